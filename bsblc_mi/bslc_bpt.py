@@ -206,12 +206,14 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         value = self.connect(scene, z_si, bsdf_z, zc.beta, zc.dVCM, zc.dVC, zc.path_length, y,
                              wavelengths, ctx, ctx_light, accept, bslc_lobe=lobe_c,
                              bslc_at_z=mi.Bool(True), roulette_p=p)
-        value, n_bad = self.finite_or_counted(value, accept)
-        stats["nonfinite_samples"] += n_bad
+        value = self.discard_nonfinite(value, accept)
+        # Counted on the device, read after the value's kernel (which computes both) has run.
+        accepted = dr.zeros(mi.UInt32, 1)
+        dr.scatter_reduce(dr.ReduceOp.Add, accepted, mi.UInt32(1), mi.UInt32(0), accept)
         per_eye = self.sum_per_eye(value, cand.eye, m)
         pixel_pos = dr.gather(mi.Point2f, pos, lanes)
         block.put(pos=pixel_pos, wavelengths=wavelengths, value=per_eye, weight=0.0, alpha=0.0)
-        n_acc = int(dr.count(accept)[0])
+        n_acc = int(accepted[0])
         stats["accepted"] += n_acc
         self.adapt_c(n_acc, m)
 

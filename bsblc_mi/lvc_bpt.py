@@ -29,6 +29,7 @@ import mitsuba as mi
 from . import mis as _mis
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
+from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
 from .vertex_cache import LightVertices, VertexCache, bytes_per_vertex
 
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
@@ -148,6 +149,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self.last_stats = {}
         self._cache_guess = _CACHE_GUESS_PER_PATH
         self.technique = None  # the BSLC technique of the current render (bslc_bpt.py)
+        self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
 
     # --- description -------------------------------------------------------------------------
     def params(self) -> dict:
@@ -194,6 +196,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         width, height = film.crop_size()
         n_pixels = width * height
         table = EmitterTable(scene)
+        self._ray_floor = offset_floor(scene)
         film.prepare([])
         eye_strategies = [s for s in self.strategies() if s != "light_tracing"]
         eye_blocks = {k: film.create_block() for k in
@@ -204,6 +207,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         stats = {"passes": spp, "light_paths_per_pass": n_pixels * self.light_paths,
                  "cache_vertices": 0, "bytes_per_cached_vertex": bytes_per_vertex(),
                  "nonfinite_samples": 0, "cache_retraces": 0}
+        # Non-finite samples discarded, counted on the device (discard_nonfinite).
+        self._nonfinite = dr.zeros(mi.UInt32, 1)
+        dr.make_opaque(self._nonfinite)
         t0 = _time.perf_counter()
         # Wavelengths (spectral variants) are shared by a pass, stratified over the passes and
         # shifted by the seed, so that renders with different seeds also average over them.
@@ -212,6 +218,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             pass_seed = mi.sample_tea_32(mi.UInt32(seed), mi.UInt32(pass_index))[0]
             self.render_pass(scene, sensor, table, int(pass_seed[0]) if dr.width(pass_seed) else 0,
                              (pass_index + wav_shift) / spp, eye_blocks, splat_block, stats)
+        stats["nonfinite_samples"] = int(self._nonfinite[0])
         stats["render_s"] = _time.perf_counter() - t0
         self.last_stats = stats
         return self.develop_blocks(film, eye_blocks, splat_block, spp)
@@ -305,9 +312,15 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         is_area = kind == AREA
         is_delta = table.is_delta(emitter, True)
         is_finite = table.is_finite(emitter, True)
-        it_light = light_point_interaction(ray, ~is_finite)
         # The same position sample reproduces an area light's point, with its normal.
         ps_light, _ = emitter.sample_position(time, position_sample, is_area)
+        # sample_ray offsets an area light's origin by Mitsuba's absolute epsilon: start from
+        # the sampled point with the scene-relative offset instead (rays.py).
+        light_p = dr.select(is_area, ps_light.p, ray.o)
+        ray.o = dr.select(is_area, offset_origin(ps_light.p, ps_light.n, ray.d, self._ray_floor),
+                          ray.o)
+        it_light = light_point_interaction(ray, ~is_finite)
+        it_light.p = light_p
         cos_light = dr.select(is_area, dr.abs(dr.dot(ps_light.n, ray.d)), 1.0)
         emission_pdf_w = table.emission_pdf_w(emitter, it_light, ray.d, cos_light, True)
         beta = mi.Spectrum(ray_weight) / pick
@@ -321,7 +334,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         dVCM = mi.Float(0.0)  # set at the first hit, where the NEE density of y0 is known
         active = (pick > 0) & (emission_pdf_w > 0) & dr.all(dr.isfinite(beta))
         depth = mi.UInt32(0)  # segments traced so far
-        prev_p = mi.Point3f(ray.o)
+        prev_p = mi.Point3f(light_p)
         max_light_len = self._depth_limit - 1  # a stored vertex still needs the edge to the eye
 
         while dr.hint(active, label="lvc_bpt light subpaths"):
@@ -333,7 +346,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             dist2 = dr.squared_norm(si.p - prev_p)
             first = active & (depth == 1)
             ds = dr.zeros(mi.DirectionSample3f, dr.width(ray.o))
-            ds.p, ds.n, ds.d, ds.dist = ray.o, ps_light.n, -ray.d, dr.sqrt(dist2)
+            ds.p, ds.n, ds.d, ds.dist = light_p, ps_light.n, -ray.d, dr.sqrt(dist2)
             ds.emitter, ds.delta = emitter, is_delta
             direct_pdf = table.direct_pdf(scene, si, ds, first)
             # area light: NEE solid angle -> area density of y0; delta lights: the pick pmf.
@@ -356,7 +369,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active = self.scatter(
                 sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint=True)
             prev_p = si.p
-            ray = si.spawn_ray(wo_world)
+            ray = spawn_ray(si, wo_world, self._ray_floor)
         return cache
 
     @staticmethod
@@ -443,18 +456,19 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         value = v.beta * f * importance * wav_weight * self.weight("light_tracing", w_light, 0.0)
         value = value / self._lp
         active &= dr.any(value != 0)
-        active &= ~scene.ray_test(si.spawn_ray_to(ds.p), active)
-        value, n_bad = self.finite_or_counted(value, active)
-        stats["nonfinite_samples"] += n_bad
+        active &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), active)
+        value = self.discard_nonfinite(value, active)
         splat_block.put(pos=ds.uv, wavelengths=wavelengths, value=value, weight=0.0, alpha=0.0,
                         active=active)
 
-    @staticmethod
-    def finite_or_counted(value: mi.Spectrum, active: mi.Bool):
-        """Zeroes non-finite samples and returns how many there were (guard with accounting)."""
+    def discard_nonfinite(self, value: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
+        """Zeroes the active lanes' non-finite samples and counts them (guard with accounting).
+
+        The count is a device-side atomic add read once when the render ends: reading it per
+        stage would evaluate the stage's kernel early and make the next kernel recompute it."""
         bad = active & ~dr.all(dr.isfinite(value))
-        n_bad = int(dr.count(bad)[0])
-        return dr.select(bad, 0.0, value), n_bad
+        dr.scatter_reduce(dr.ReduceOp.Add, self._nonfinite, mi.UInt32(1), mi.UInt32(0), bad)
+        return dr.select(bad, 0.0, value)
 
     # --- 3. eye subpaths ---------------------------------------------------------------------
     @dr.syntax
@@ -556,8 +570,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
             # --- s = 1: next-event estimation
             nee = mi.Bool(non_delta)  # a copy: `&=` below is in place
-            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(nee), True, nee)
+            # Visibility is tested here, with the scene-relative ray offset (rays.py).
+            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(nee), False, nee)
             nee &= ds.pdf > 0
+            nee &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), nee)
             wo = si.to_local(ds.d)
             f, pdf_fwd = bsdf.eval_pdf(ctx, si, wo, nee)
             pdf_rev = reverse_pdf(bsdf, ctx, si, wo, nee)
@@ -597,15 +613,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 if dr.hint(technique.lobe_kind == "true", mode="scalar"):
                     g_prev = bsdf.eval(technique.ctx_glossy, si, bs.wo, from_eligible)
             prev = mi.Interaction3f(si)
-            ray = si.spawn_ray(wo_world)
+            ray = spawn_ray(si, wo_world, self._ray_floor)
 
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
-        n_bad_total = 0
         for key, value in contributions.items():
-            value, n_bad = self.finite_or_counted(value, mi.Bool(True))
-            contributions[key] = value
-            n_bad_total += n_bad
-        stats["nonfinite_samples"] += n_bad_total
+            contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
         if "bslc" in eye_blocks:
             # The roulette pass adds weight-0 values; its block needs the samples' weights too.
             contributions["bslc"] = mi.Spectrum(0.0)
@@ -668,6 +680,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 if not self.debug_technique:  # debug: the technique alone, unweighted
                     contrib *= tech.split_count(roulette_p)
         active &= dr.any(contrib != 0)
-        shadow = z.spawn_ray_to(y_si.p)
+        shadow = spawn_ray_to(z, y_si.p, self._ray_floor)
         active &= ~scene.ray_test(shadow, active)
         return dr.select(active, contrib * self.weight(technique, w_light, w_camera, extra), 0.0)

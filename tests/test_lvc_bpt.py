@@ -242,6 +242,22 @@ def test_last_stats(name):
     assert np.all(np.isfinite(image)) and image.mean() > 0
 
 
+
+def test_nonfinite_guard_zeroes_and_counts():
+    """The guard behind ``nonfinite_samples``: active NaN / Inf samples become 0 and are
+    counted; finite and inactive lanes are left alone."""
+    import drjit as dr
+    integ = load_integrator("lvc_bpt")
+    integ._nonfinite = dr.zeros(mi.UInt32, 1)
+    x = mi.Float([1.0, float("nan"), float("inf"), 2.0, float("nan"), -float("inf")])
+    value = mi.Spectrum(x, mi.Float(1.0), mi.Float(1.0))
+    active = mi.Bool([True, True, True, True, False, True])
+    out = np.asarray(integ.discard_nonfinite(value, active)[0])
+    assert int(integ._nonfinite[0]) == 3
+    assert out[0] == 1.0 and out[3] == 2.0
+    assert out[1] == 0.0 and out[2] == 0.0 and out[5] == 0.0
+    assert np.isnan(out[4])  # an inactive lane is not a sample
+
 # --- spectral --------------------------------------------------------------------------------
 SPECTRAL_SCRIPT = r"""
 import json, sys

@@ -5,7 +5,7 @@ scenes scaled by 1e-4 and 1e4, light sources almost touching a surface, degenera
 (nearly) zero-area lights, a light enclosed in geometry, zero and huge radiance, unlimited depth
 with Russian roulette, determinism of seeds and culling backends, the spectral variant, and (slow)
 a cache of ten million vertices. Every render must be finite, and the integrator's own count of
-discarded non-finite samples must be 0: the guard in ``finite_or_counted`` zeroes NaN/Inf, so the
+discarded non-finite samples must be 0: the guard in ``discard_nonfinite`` zeroes NaN/Inf, so the
 image alone would hide them.
 
 Where a stressed result has an unstressed counterpart (scale, depth) the two are compared by region
@@ -209,30 +209,15 @@ def unscaled():
 
 
 @pytest.mark.parametrize("kind", INTEGRATORS)
-@pytest.mark.parametrize("s", (1e-3, 1e4))
+@pytest.mark.parametrize("s", (1e-4, 1e-3, 1e4))
 def test_scene_scale(kind, s, unscaled):
     """Scaling shapes, camera and light by ``s`` leaves an area-lit image unchanged, and the same
     seeds give nearly the same image (lvc_bpt is scale invariant up to float rounding; bslc_bpt
-    with ``c`` scaled by ``s^2``): paired block means must agree within their per-seed spread."""
+    with ``c`` scaled by ``s^2``): paired block means must agree within their per-seed spread.
+
+    Mitsuba's own ray offsets are absolute below scale 1 (its ``path`` image doubles at 1e-4 in
+    this scene); the integrators spawn rays with scene-relative offsets (bsblc_mi/rays.py)."""
     assert_paired_agree(scale_images(kind, s), unscaled[kind], f"{kind}_scale_{s:g}")
-
-
-@pytest.mark.parametrize("kind", INTEGRATORS)
-@pytest.mark.xfail(strict=True, reason=(
-    "scale 1e-4: the wall (upper image half) is ~22 % darker than path's at the same scale "
-    "(t ~ 10), whole image -2 to -5 %; both differ from the unscaled image (path +108 %, "
-    "lvc_bpt +139 %): below scale 1 Mitsuba's absolute ray offsets dominate, and lvc_bpt's "
-    "connection / light-tracing rays spawn differently from path's NEE. Reported to the lead."))
-def test_scene_scale_1e_4_matches_path(kind):
-    """At scale 1e-4 Mitsuba itself is not scale invariant: its ray offsets are
-    ``(1 + max|p|) * RayEpsilon`` (absolute below scale 1), so the built-in ``path`` image
-    changes too (mean 0.10 -> 0.21 in this scene). The oracle is therefore ``path`` at the same
-    scale (same ray spawning), compared by region means (Welch, tests/_stats.py)."""
-    s = 1e-4
-    test = scale_images(kind, s, seeds=range(6), spp=4)
-    ref = scale_images("path", s, seeds=range(100, 106), spp=16)
-    assert_regions_agree(test, ref, f"{kind}_scale_1e-4_vs_path", blocks=(2, 2),
-                         max_detectable_rel=None)
 
 
 # ------------------------------------------------------------------------------------------------
