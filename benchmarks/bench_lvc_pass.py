@@ -103,10 +103,21 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
     try:
         for i in range(passes):
             wall += timed_pass(scene, integrator, seed + i)["wall_s"]
+        out = {k: 1e3 * v / passes for k, v in spent.items()}
+        # The same eye pass without its cache connections (the eye stage is told the cache is
+        # empty): what a pass would cost if connections were free.
+        spent["trace_eye_paths"] = 0.0
+        with_connections = integrator.trace_eye_paths
+
+        def no_connections(scene_, sensor, table, cache, size, *rest):
+            return with_connections(scene_, sensor, table, cache, 0, *rest)
+        integrator.trace_eye_paths = no_connections
+        for i in range(passes):
+            timed_pass(scene, integrator, seed + i)
+        out["eye_no_connections"] = 1e3 * spent["trace_eye_paths"] / passes
     finally:
         for key in STAGES:
             delattr(integrator, key)
-    out = {k: 1e3 * v / passes for k, v in spent.items()}
     out["wall"] = 1e3 * wall / passes
     out["other"] = out["wall"] - sum(out[k] for k in STAGES)
     return out
@@ -252,16 +263,23 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
             lines += [f"Where an lvc_bpt pass goes (ms per pass, mean of {args.stage_passes} "
                       "passes with a sync after each stage; `light` = light subpaths + cache "
                       "fill, `camera` = light tracing t=1, `eye` = eye subpaths with emitter "
-                      "hits, NEE and cache connections, `develop` = the films; `path` = the "
-                      "median path pass above):", "",
-                      "| scene | light | camera | eye | develop | other | total | path |",
-                      "|---|---|---|---|---|---|---|---|"]
+                      "hits, NEE and cache connections, `eye w/o conn.` = the same eye pass "
+                      "told the cache is empty, `develop` = the films; `path` = the median path "
+                      "pass above; `floor` = (light + camera + eye w/o conn.) / path, the ratio "
+                      "a pass would have if cache connections were free):", "",
+                      "| scene | light | camera | eye | eye w/o conn. | develop | other | total "
+                      "| path | floor |",
+                      "|---|---|---|---|---|---|---|---|---|---|"]
             for r in staged:
                 st = r["stages_ms"]
+                path_ms = r['methods']['path']['pass_ms_median']
+                floor = (st['trace_light_paths'] + st['connect_to_camera']
+                         + st['eye_no_connections']) / path_ms
                 lines.append(f"| {r['scene']} | {st['trace_light_paths']:.1f} | "
                              f"{st['connect_to_camera']:.1f} | {st['trace_eye_paths']:.1f} | "
+                             f"{st['eye_no_connections']:.1f} | "
                              f"{st['develop_blocks']:.1f} | {st['other']:.1f} | {st['wall']:.1f} | "
-                             f"{r['methods']['path']['pass_ms_median']:.1f} |")
+                             f"{path_ms:.1f} | {floor:.2f} |")
             lines.append("")
     if big is not None:
         if big.get("ok"):

@@ -253,8 +253,16 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
                                        dr.gather(mi.Float, cand.xi, idx))
             return cand
         bvh = _bvh.build_light_bvh(positions, c, leaf_size=self.leaf_size)
-        return _bvh.find_candidates(bvh, lobes, positions, c, pass_seed, culling=self.culling,
-                                    kind=kind)
+        # Candidate buffers: 12 bytes per entry, within the memory budget.
+        budget = min(int(self.memory_budget_mb * 2**20 / 12), 2**31)
+        try:
+            return _bvh.find_candidates(bvh, lobes, positions, c, pass_seed,
+                                        culling=self.culling, kind=kind, max_candidates=budget)
+        except _bvh.CandidateBudgetError as err:
+            raise ValueError(
+                f"{self.name}: with c = {self._c_adapted:g} the eye lobes gather more candidate "
+                f"connections than memory_budget_mb = {self.memory_budget_mb:g} holds ({err}); "
+                f"lower 'bslc_c' (or set it to 0, automatic) or raise 'memory_budget_mb'") from None
 
     def adapt_c(self, accepted: int, eligible: int) -> None:
         """Moves ``c`` toward ``bslc_connections`` accepted connections per eligible vertex for the

@@ -426,6 +426,16 @@ class _BufferSink:
         return tuple(dr.gather(type(v), v, idx) for v in (self.eye, self.light, self.xi))
 
 
+class CandidateBudgetError(ValueError):
+    """The lobes' candidates would not fit the candidate buffers (too large a ``c``)."""
+
+
+def _check_budget(count: int, max_candidates: int) -> None:
+    if count > max_candidates:
+        raise CandidateBudgetError(
+            f"find_candidates: {count} candidates exceed the limit of {max_candidates}")
+
+
 def _sorted(eye: mi.UInt32, light: mi.UInt32, xi: mi.Float):
     """The candidates sorted by (eye, light) with one unique 64-bit key."""
     key = (mi.UInt64(eye) << 32) | mi.UInt64(light)
@@ -436,7 +446,7 @@ def _sorted(eye: mi.UInt32, light: mi.UInt32, xi: mi.Float):
 def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.Float,
                     seed: Union[int, mi.UInt32], eye_offset: Union[int, mi.UInt32] = 0,
                     culling: bool = True, kind: str = "bound", emit: str = "inc",
-                    capacity: int = 0) -> Candidates:
+                    capacity: int = 0, max_candidates: int = 2**31) -> Candidates:
     """All candidate pairs of the eye lobes with the cache [CULLING_SPEC 3, 4].
 
     Args:
@@ -450,6 +460,8 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
         emit: 'inc' (one traversal, scatter_inc, rerun on overflow) or 'count' (a counting
             traversal, a prefix sum and a filling traversal).
         capacity: initial number of leaf blocks for 'inc' (0: 16 per eye vertex).
+        max_candidates: buffer entries allowed; more raise :class:`CandidateBudgetError`
+            (Dr.Jit arrays hold at most 2^32 entries).
 
     Returns:
         :class:`Candidates` sorted by ``(eye, light)``, with per eye vertex statistics.
@@ -473,6 +485,7 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
     if emit == "count":
         stats, _ = _traverse(*args, _CountSink())
         total = int(dr.sum(stats.candidates)[0])
+        _check_budget(total, max_candidates)
         sink = _BufferSink(total, ls, dr.prefix_sum(stats.candidates))  # exclusive
         stats, _ = _traverse(*args, sink)
         used = total
@@ -481,6 +494,7 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
         sink = _BufferSink(capacity if capacity > 0 else 16 * n_eye, ls)
         stats, _ = _traverse(*args, sink)
         blocks = int(sink.counter[0])
+        _check_budget(blocks * ls, max_candidates)
         if blocks > sink.blocks:
             mi.Log(mi.LogLevel.Debug, f"find_candidates: {blocks} candidate blocks overflow the "
                    f"buffer of {sink.blocks}; rerunning with the exact size")

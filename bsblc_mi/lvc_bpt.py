@@ -333,6 +333,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                         self.h(dr.select(is_finite, cos_light, 1.0) / emission_pdf_w))
         dVCM = mi.Float(0.0)  # set at the first hit, where the NEE density of y0 is known
         active = (pick > 0) & (emission_pdf_w > 0) & dr.all(dr.isfinite(beta))
+        # Roulette on the throughput relative to the emitted one: a light subpath's beta starts
+        # at the emitted power (any scale), an eye subpath's near 1.
+        rr_scale = dr.select(active & (dr.max(beta) > 0), dr.rcp(dr.max(beta)), 0.0)
         depth = mi.UInt32(0)  # segments traced so far
         prev_p = mi.Point3f(light_p)
         max_light_len = self._depth_limit - 1  # a stored vertex still needs the edge to the eye
@@ -367,7 +370,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # --- continue: sample the BSDF in importance mode
             active &= depth < max_light_len
             bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active = self.scatter(
-                sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint=True)
+                sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint=True,
+                rr_scale=rr_scale)
             prev_p = si.p
             ray = spawn_ray(si, wo_world, self._ray_floor)
         return cache
@@ -393,10 +397,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
         return dr.select(delta, w_delta, value)
 
-    def scatter(self, sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint: bool):
+    def scatter(self, sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint: bool,
+                rr_scale=1.0):
         """Samples the next direction of a subpath and updates its throughput, its MIS sums
-        [ALGORITHM.md 2, after sampling] and Russian roulette [as in Mitsuba's path].
-        ``adjoint``: a light subpath (shading-normal correction of importance transport).
+        [ALGORITHM.md 2, after sampling] and Russian roulette [as in Mitsuba's path] on
+        ``beta * rr_scale``. ``adjoint``: a light subpath (shading-normal correction of
+        importance transport).
 
         Returns (bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active)."""
         bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active),
@@ -413,7 +419,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if adjoint:
             beta *= shading_correction(si, wo_world)
         active = active & (bs.pdf > 0) & dr.any(beta != 0)
-        q = dr.minimum(dr.max(beta) * dr.square(bs.eta), 0.95)
+        q = dr.minimum(dr.max(beta) * rr_scale * dr.square(bs.eta), 0.95)
         rr = active & (depth >= self.rr_depth)
         survive = sampler.next_1d(rr) < q
         beta = dr.select(rr, beta / q, beta)

@@ -412,10 +412,12 @@ print(json.dumps(dict(smoke=smoke, passed=cmp.passed, detectable=cmp.min_detecta
 '''
 
 
-@pytest.mark.slow  # statistical image test; see the issue notes (not yet passing reliably)
+@pytest.mark.slow  # statistical image test, about 30 s
 def test_spectral_variant_smoke_and_agreement():
+    # 16 passes per replica: a pass shares one wavelength sample, so colour noise falls with
+    # the passes of a replica (8 replicas of 4 passes could only detect a 74 % bias).
     script = SPECTRAL_SCRIPT.format(tests=os.path.dirname(os.path.abspath(__file__)),
-                                    scene=os.path.abspath(GLOSSY), k_b=8, k_l=8, spp=4)
+                                    scene=os.path.abspath(GLOSSY), k_b=16, k_l=16, spp=16)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-4000:]

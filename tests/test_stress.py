@@ -490,7 +490,11 @@ def test_ten_million_vertex_cache(kind):
     """1024 x 1024 pixels, 4 light paths each, in a closed box: ~10 M cached vertices in one
     pass. Completes, finite; prints the peak resident memory (ru_maxrss)."""
     scene = mi.load_dict(closed_box(res=1024))
-    integ = integrator(kind, light_paths=4, max_depth=5)
+    n_light = 1024 * 1024 * 4
+    # Accepted connections grow as c |C|: scale the fixed c down with the cache (BSLC_C is set
+    # for RES x RES light paths), or the lobes would gather ~1e9 candidates.
+    extra = {"bslc_c": BSLC_C * RES * RES / n_light} if kind == "bslc_bpt" else {}
+    integ = integrator(kind, light_paths=4, max_depth=5, **extra)
     img = render(scene, integ, seed=0, spp=1)
     stats = integ.last_stats
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -499,6 +503,21 @@ def test_ten_million_vertex_cache(kind):
           f"render {stats['render_s']:.1f} s, stats {stats}")
     assert_finite(img, integ, f"{kind}, 10 M vertex cache")
     assert stats["cache_vertices"] >= 8_000_000
+    if kind == "bslc_bpt":
+        assert stats["accepted"] > 0 and stats["eligible_vertices"] > 0
+
+
+def test_too_large_c_names_the_parameter():
+    """A fixed ``bslc_c`` far too large for the cache gives a clear error naming the parameter
+    (not Dr.Jit's array-size limit); the candidate budget follows ``memory_budget_mb``."""
+    scene = mi.load_dict(closed_box())
+    integ = integrator("bslc_bpt", bslc_c=1e6, memory_budget_mb=1.0)
+    with pytest.raises(Exception) as info:
+        render(scene, integ, spp=1)
+    err = info.value
+    while err.__cause__ is not None and "bslc_c" not in str(err):
+        err = err.__cause__
+    assert "bslc_c" in str(err) and "memory_budget_mb" in str(err), str(info.value)
 
 
 @pytest.mark.slow
