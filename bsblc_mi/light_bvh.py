@@ -493,6 +493,9 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
         # Blocks of leaf_size entries; about 16 candidates per eye vertex by default.
         sink = _BufferSink(capacity if capacity > 0 else 16 * n_eye, ls)
         stats, _ = _traverse(*args, sink)
+        # One kernel for the statistics and the candidates (the scatters are its side effects):
+        # reading the counter alone would run the traversal again for the statistics.
+        dr.eval(stats)
         blocks = int(sink.counter[0])
         _check_budget(blocks * ls, max_candidates)
         if blocks > sink.blocks:
