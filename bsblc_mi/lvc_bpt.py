@@ -464,8 +464,41 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         active &= dr.any(value != 0)
         active &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), active)
         value = self.discard_nonfinite(value, active)
-        splat_block.put(pos=ds.uv, wavelengths=wavelengths, value=value, weight=0.0, alpha=0.0,
-                        active=active)
+        if sensor.film().rfilter().class_name() == "BoxFilter":
+            self.splat_in_order(splat_block, sensor.film(), ds.uv, value, wavelengths, active)
+        else:  # atomic adds: the same image up to the order of float additions
+            splat_block.put(pos=ds.uv, wavelengths=wavelengths, value=value, weight=0.0,
+                            alpha=0.0, active=active)
+
+    @staticmethod
+    @dr.syntax
+    def splat_in_order(block: mi.ImageBlock, film: mi.Film, pos: mi.Point2f, value: mi.Spectrum,
+                       wavelengths: mi.Spectrum, active: mi.Bool) -> None:
+        """Light-tracing splats through a box filter, summed per pixel in the order of the cache
+        and added by one lane per pixel: atomic adds of many lanes into one pixel would make the
+        image depend on thread scheduling (a pass's splats share its wavelengths, so their sum
+        converts to colour as they would)."""
+        width, height = film.crop_size()
+        n_pixels = width * height
+        offset = mi.Point2i(film.crop_offset())
+        pix = mi.Point2i(dr.floor(pos)) - offset  # the box filter's one pixel
+        active = active & (pix.x >= 0) & (pix.y >= 0) & (pix.x < width) & (pix.y < height)
+        pixel = mi.UInt32(pix.y * width + pix.x)
+        key = dr.select(active, (mi.UInt64(pixel) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(pos))),
+                        mi.UInt64(2**64 - 1))
+        sorted_value = dr.gather(type(value), value, dr.argsort(key))
+        count = dr.zeros(mi.UInt32, n_pixels)
+        dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), pixel, active)
+        k = dr.prefix_sum(count)  # exclusive: each pixel's first splat in the sorted order
+        end = k + count
+        total = dr.zeros(type(value), n_pixels)
+        while dr.hint(k < end, label="lvc_bpt splats per pixel"):
+            total += dr.gather(type(value), sorted_value, k, k < end)
+            k += 1
+        lane = dr.arange(mi.UInt32, n_pixels)
+        center = mi.Point2f(mi.Point2i(lane % width, lane // width) + offset) + 0.5
+        block.put(pos=center, wavelengths=wavelengths, value=total, weight=0.0, alpha=0.0,
+                  active=count > 0)
 
     def discard_nonfinite(self, value: mi.Spectrum, active: mi.Bool) -> mi.Spectrum:
         """Zeroes the active lanes' non-finite samples and counts them (guard with accounting).

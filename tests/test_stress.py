@@ -432,6 +432,24 @@ def test_same_seed_bit_identical(kind, backend):
         assert np.array_equal(first, again), float(np.abs(first - again).max())
 
 
+@pytest.mark.parametrize("kind", INTEGRATORS)
+def test_same_seed_bit_identical_multithreaded(kind):
+    """As above at 128 x 128 in a closed box: the light-tracing splats (~60 k vertices) and the
+    eye pass span several of Dr.Jit's CPU work blocks, so adds into one pixel from several
+    threads would change the bits from run to run (they did, before lvc_bpt's ordered
+    splats). Each strategy image is compared."""
+    scene = mi.load_dict(closed_box(res=128))
+    integ = integrator(kind, strategy_images=True)
+    images = []
+    for _ in range(4):
+        render(scene, integ, seed=3, spp=2)
+        images.append({k: np.asarray(v) for k, v in integ.strategy_images.items()})
+    assert integ.last_stats["cache_vertices"] > 2 * 16384
+    for again in images[1:]:
+        for key, value in images[0].items():
+            assert np.array_equal(value, again[key]), (key, float(np.abs(value - again[key]).max()))
+
+
 def test_backends_bit_identical():
     """Both culling backends accept the same pairs (CULLING_SPEC), so the images agree bit for
     bit."""
