@@ -55,16 +55,21 @@ def _kernel_ms() -> float:
     return float(sum(k.get("execution_time", 0.0) for k in dr.kernel_history()))
 
 
+# Samples per mi.render call (--spp); a "pass" is one of them: times are divided by it.
+SPP = 1
+
+
 def timed_pass(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[str, float]:
-    """One 1-spp pass: wall seconds, kernel seconds, and the integrator's stats."""
+    """One render of ``SPP`` samples per pixel: wall and kernel seconds per sample (pass), and
+    the integrator's stats."""
     dr.sync_thread()
     _kernel_ms()
     t0 = time.perf_counter()
-    image = mi.render(scene, integrator=integrator, spp=1, seed=seed)
+    image = mi.render(scene, integrator=integrator, spp=SPP, seed=seed)
     dr.eval(image)
     dr.sync_thread()
     wall = time.perf_counter() - t0
-    return {"wall_s": wall, "kernel_s": _kernel_ms() * 1e-3,
+    return {"wall_s": wall / SPP, "kernel_s": _kernel_ms() * 1e-3 / SPP,
             "stats": dict(getattr(integrator, "last_stats", {}) or {})}
 
 
@@ -134,7 +139,8 @@ def bench_scene(name: str, res: int, passes: int, light_paths: int, seed: int,
     out: Dict = {"scene": name, "res": res, "max_depth": depth, "methods": {}}
     for label, integ in methods.items():
         warm = timed_pass(scene, integ, seed)
-        out["methods"][label] = {"warmup_s": warm["wall_s"], "warmup_kernel_s": warm["kernel_s"],
+        out["methods"][label] = {"warmup_s": warm["wall_s"] * SPP,
+                                 "warmup_kernel_s": warm["kernel_s"] * SPP,
                                  "passes": []}
     for i in range(passes):  # interleaved
         for label, integ in methods.items():
@@ -153,7 +159,8 @@ def bench_scene(name: str, res: int, passes: int, light_paths: int, seed: int,
         n_light = stats.get("light_paths_per_pass", 0)
         m["light_paths_per_pass"] = n_light
         m["paths_per_s"] = (n_light + n_pixels) / statistics.median(walls)
-        verts = [p["stats"].get("cache_vertices", 0) for p in m["passes"]]
+        verts = [p["stats"].get("cache_vertices", 0) / max(p["stats"].get("passes", 1), 1)
+                 for p in m["passes"]]
         m["cache_vertices_per_pass"] = statistics.mean(verts) if verts else 0
         m["bytes_per_cached_vertex"] = stats.get("bytes_per_cached_vertex")
         if label == "lvc_bpt" and m["cache_vertices_per_pass"]:
@@ -233,7 +240,8 @@ def run_big_child(args) -> Dict:
 def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
     lines = [f"`benchmarks/bench_lvc_pass.py` on {platform.machine()} ({os.cpu_count()} cores, "
              f"shared), variant `{mi.variant()}`, Mitsuba {mi.__version__}; {args.res}x{args.res}, "
-             f"1 spp per pass, lvc_bpt light_paths={args.light_paths}, {args.passes} passes per "
+             f"{args.spp} spp per mi.render call (times per spp = per pass), lvc_bpt "
+             f"light_paths={args.light_paths}, {args.passes} renders per "
              "method interleaved with the other method, median (min-max) wall ms per pass; "
              f"warm-up = first pass (tracing + {'compilation' if os.environ.get(_COLD_ENV) else 'compilation or kernel-cache load'} + render); "
              "kernels = summed Dr.Jit kernel execution time of a pass (median), the rest of a "
@@ -308,6 +316,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", nargs="*", default=list(SCENES))
     ap.add_argument("--res", type=int, default=128)
     ap.add_argument("--passes", type=int, default=10)
+    ap.add_argument("--spp", type=int, default=1,
+                    help="samples per mi.render call; times are per sample (pass)")
     ap.add_argument("--light-paths", type=int, default=1)
     ap.add_argument("--stage-passes", type=int, default=3,
                     help="extra lvc_bpt passes with a per-stage split (0: none)")
@@ -344,6 +354,8 @@ def main(argv=None) -> int:
     import bsblc_mi  # noqa: F401  (registers the integrators)
 
     dr.set_flag(dr.JitFlag.KernelHistory, True)
+    global SPP
+    SPP = max(args.spp, 1)
     if args.big_child:
         print("BIG_JSON " + json.dumps(big_check(args.big_scene, args.big_res, args.big_light_paths,
                                                  args.big_max_depth, args.seed)), flush=True)

@@ -484,6 +484,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         pix = mi.Point2i(dr.floor(pos)) - offset  # the box filter's one pixel
         active = active & (pix.x >= 0) & (pix.y >= 0) & (pix.x < width) & (pix.y < height)
         pixel = mi.UInt32(pix.y * width + pix.x)
+        dr.eval(value, pixel, active)  # one light-tracing kernel for the sort, sums and counts
         key = dr.select(active, (mi.UInt64(pixel) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(pos))),
                         mi.UInt64(2**64 - 1))
         sorted_value = dr.gather(type(value), value, dr.argsort(key))
