@@ -48,7 +48,8 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
      * - bslc_c
        - |float|
        - The global variance constant ``c`` of the roulette [talk Eq. 1], in scene units
-         squared. 0 = set it from ``bslc_connections``. (Default: 0)
+         squared. 0 = set it from ``bslc_connections``. A fixed ``c`` whose candidates would not
+         fit ``memory_budget_mb`` stops the render with an error. (Default: 0)
      * - bslc_connections
        - |float|
        - Target expected number of accepted roulette connections per eligible vertex; ``c`` is
