@@ -89,7 +89,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
          paths). 1 shows emitters only, 2 direct light, as in Mitsuba's ``path``. (Default: -1)
      * - rr_depth
        - |int|
-       - Path length, in segments, from which Russian roulette is used on both subpaths. (Default: 5)
+       - Path length, in segments, from which Russian roulette is used on both subpaths (on the
+         throughput; on light subpaths relative to the emitted power). (Default: 5)
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. (Default: false)
