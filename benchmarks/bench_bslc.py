@@ -40,13 +40,14 @@ import math
 import os
 import platform
 import sys
-import time
 from typing import Dict, List, Optional
 
 import numpy as np
 
 import drjit as dr
 import mitsuba as mi
+
+from _timing import timed  # benchmarks/ is on sys.path when a script runs
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENE = os.path.join(HERE, "..", "examples", "scenes", "glossy_caustic.xml")
@@ -276,18 +277,6 @@ def cache_positions(scene, integ, total: int, chunk: int, seed: int) -> mi.Point
     return allp
 
 
-def _timed(fn, repeats: int):
-    times, out = [], None
-    for _ in range(1 + repeats):
-        dr.sync_thread()
-        t0 = time.perf_counter()
-        out = fn()
-        dr.eval(out)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    return times[0], min(times[1:]) if repeats else times[0], out
-
-
 def run_scaling(args) -> Dict:
     from bsblc_mi import light_bvh as lb
 
@@ -302,10 +291,10 @@ def run_scaling(args) -> Dict:
         pos = mi.Point3f(*(mi.Float(allp[:n, i].copy()) for i in range(3)))
         c = dr.full(mi.Float, c_pass * n_pass / n, n)
         dr.eval(pos, c)
-        tb0, tb, bvh = _timed(lambda: lb.build_light_bvh(pos, c, leaf_size=4),
-                               args.scaling_repeats)
-        tt0, tt, cand = _timed(lambda: lb.find_candidates(bvh, lobes, pos, c, seed),
-                               args.scaling_repeats)
+        tb0, tb, bvh = timed(lambda: lb.build_light_bvh(pos, c, leaf_size=4),
+                              args.scaling_repeats)
+        tt0, tt, cand = timed(lambda: lb.find_candidates(bvh, lobes, pos, c, seed),
+                              args.scaling_repeats)
         st = cand.stats
         row = {"n": n, "depth": bvh.depth, "c": c_pass * n_pass / n, "build_s": tb,
                "build_first_s": tb0, "find_s": tt, "find_first_s": tt0,

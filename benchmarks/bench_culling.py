@@ -15,23 +15,11 @@ repeats. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
-import time
 
 import drjit as dr
 import mitsuba as mi
 
-
-def _timed(fn, repeats):
-    """(first-call seconds, best steady seconds, last result) of fn()."""
-    times, out = [], None
-    for _ in range(1 + repeats):
-        dr.sync_thread()
-        t0 = time.perf_counter()
-        out = fn()
-        dr.eval(out)
-        dr.sync_thread()
-        times.append(time.perf_counter() - t0)
-    return times[0], min(times[1:]) if repeats else times[0], out
+from _timing import timed  # benchmarks/ is on sys.path when a script runs
 
 
 def make_cache(n: int, seed: int = 0):
@@ -75,7 +63,7 @@ def run(sizes, n_eye, alpha, target, leaf_size, repeats, emit_modes):
         pos = make_cache(n)
         c = dr.full(mi.Float, scale_c / n, n)
         dr.eval(pos, c)
-        t_b0, t_b, bvh = _timed(lambda: lb.build_light_bvh(pos, c, leaf_size), repeats)
+        t_b0, t_b, bvh = timed(lambda: lb.build_light_bvh(pos, c, leaf_size), repeats)
         for emit in emit_modes:
             ps = dr.gather(mi.Point3f, pos, bvh.order)
             cs = dr.gather(mi.Float, c, bvh.order)
@@ -93,10 +81,10 @@ def run(sizes, n_eye, alpha, target, leaf_size, repeats, emit_modes):
                 dr.eval(stats, sink.eye, sink.light, sink.xi, sink.counter)
                 return stats, sink
 
-            t_t0, t_t, (stats, sink) = _timed(traverse, repeats)
+            t_t0, t_t, (stats, sink) = timed(traverse, repeats)
             used = (int(sink.counter[0]) * leaf_size if emit == "inc"
                     else int(dr.sum(stats.candidates)[0]))
-            t_s0, t_s, _ = _timed(lambda: lb._sorted(*sink.compact(used)), repeats)
+            t_s0, t_s, _ = timed(lambda: lb._sorted(*sink.compact(used)), repeats)
             rows.append(dict(
                 n=n, emit=emit, depth=bvh.depth, build=t_b, build0=t_b0, trav=t_t, trav0=t_t0,
                 sort=t_s, sort0=t_s0, rate=n_eye / t_t,

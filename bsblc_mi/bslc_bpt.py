@@ -17,7 +17,7 @@ import mitsuba as mi
 from . import light_bvh as _bvh
 from .bslc import LOBES, BSLCTechnique
 from .lobe import EyeLobe
-from .lvc_bpt import STRATEGIES, LVCBPTIntegrator
+from .lvc_bpt import STRATEGIES, LVCBPTIntegrator, sum_per_group
 from .vertex_cache import LightVertices
 
 BACKENDS = ("drjit", "native", "auto")
@@ -211,29 +211,13 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         # Counted on the device, read after the value's kernel (which computes both) has run.
         accepted = dr.zeros(mi.UInt32, 1)
         dr.scatter_reduce(dr.ReduceOp.Add, accepted, mi.UInt32(1), mi.UInt32(0), accept)
-        per_eye = self.sum_per_eye(value, cand.eye, m)
+        # Candidates are sorted by eye vertex: one fixed-order sum and one add per vertex.
+        per_eye, _ = sum_per_group(value, cand.eye, m)
         pixel_pos = dr.gather(mi.Point2f, pos, lanes)
         block.put(pos=pixel_pos, wavelengths=wavelengths, value=per_eye, weight=0.0, alpha=0.0)
         n_acc = int(accepted[0])
         stats["accepted"] += n_acc
         self.adapt_c(n_acc, m)
-
-    @staticmethod
-    @dr.syntax
-    def sum_per_eye(value: mi.Spectrum, eye: mi.UInt32, m: int) -> mi.Spectrum:
-        """Sum of the (eye-sorted) candidate values of each eligible vertex, in a fixed order:
-        one image-block add per eye vertex keeps the image bit-identical for a seed (atomic adds
-        of many candidates into one pixel would depend on thread scheduling)."""
-        dr.eval(value)
-        count = dr.zeros(mi.UInt32, m)
-        dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), eye)
-        k = dr.prefix_sum(count)  # exclusive: the first candidate of each eye vertex
-        end = k + count
-        total = mi.Spectrum(0.0)
-        while dr.hint(k < end, label="bslc_bpt sum per eye vertex"):
-            total += dr.gather(mi.Spectrum, value, k, k < end)
-            k += 1
-        return total
 
     def find_candidates(self, positions, c, lobes, pass_seed):
         """Candidates ``xi < P_bound`` (``true`` lobe: also inside the slab) from the backend."""

@@ -66,6 +66,24 @@ def shading_correction(si: mi.SurfaceInteraction3f, wo_world: mi.Vector3f) -> mi
     return dr.select(consistent & (den > 0), num / den, 0.0)
 
 
+@dr.syntax
+def sum_per_group(value, group: mi.UInt32, n_groups: int):
+    """Sums of the values of each group, added in their order, for values sorted by ``group``
+    (``0 <= group < n_groups``); returns (sums, counts). A fixed order keeps images bit-identical
+    for a seed where atomic adds of many lanes into one pixel would depend on thread scheduling.
+    """
+    dr.eval(value)
+    count = dr.zeros(mi.UInt32, n_groups)
+    dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), group)
+    k = dr.prefix_sum(count)  # exclusive: each group's first value
+    end = k + count
+    total = dr.zeros(type(value), n_groups)
+    while dr.hint(k < end, label="sum per group"):
+        total += dr.gather(type(value), value, k, k < end)
+        k += 1
+    return total, count
+
+
 def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f,
                 wo_local: mi.Vector3f, active: mi.Bool) -> mi.Float:
     """Solid-angle density of sampling ``si.wi`` when arriving from ``wo_local`` (MITSUBA_NOTES)."""
@@ -472,7 +490,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                             alpha=0.0, active=active)
 
     @staticmethod
-    @dr.syntax
     def splat_in_order(block: mi.ImageBlock, film: mi.Film, pos: mi.Point2f, value: mi.Spectrum,
                        wavelengths: mi.Spectrum, active: mi.Bool) -> None:
         """Light-tracing splats through a box filter, summed per pixel in the order of the cache
@@ -480,24 +497,19 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         image depend on thread scheduling (a pass's splats share its wavelengths, so their sum
         converts to colour as they would)."""
         width, height = film.crop_size()
-        n_pixels = width * height
         offset = mi.Point2i(film.crop_offset())
         pix = mi.Point2i(dr.floor(pos)) - offset  # the box filter's one pixel
         active = active & (pix.x >= 0) & (pix.y >= 0) & (pix.x < width) & (pix.y < height)
         pixel = mi.UInt32(pix.y * width + pix.x)
-        dr.eval(value, pixel, active)  # one light-tracing kernel for the sort, sums and counts
-        key = dr.select(active, (mi.UInt64(pixel) << 32) | mi.UInt64(dr.arange(mi.UInt32, dr.width(pos))),
-                        mi.UInt64(2**64 - 1))
-        sorted_value = dr.gather(type(value), value, dr.argsort(key))
-        count = dr.zeros(mi.UInt32, n_pixels)
-        dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), pixel, active)
-        k = dr.prefix_sum(count)  # exclusive: each pixel's first splat in the sorted order
-        end = k + count
-        total = dr.zeros(type(value), n_pixels)
-        while dr.hint(k < end, label="lvc_bpt splats per pixel"):
-            total += dr.gather(type(value), sorted_value, k, k < end)
-            k += 1
-        lane = dr.arange(mi.UInt32, n_pixels)
+        dr.eval(value, pixel, active)  # one light-tracing kernel for everything below
+        lanes = dr.compress(active)
+        if dr.width(lanes) == 0:
+            return
+        key = (mi.UInt64(dr.gather(mi.UInt32, pixel, lanes)) << 32) | mi.UInt64(lanes)
+        order = dr.gather(mi.UInt32, lanes, dr.argsort(key))
+        total, count = sum_per_group(dr.gather(type(value), value, order),
+                                     dr.gather(mi.UInt32, pixel, order), width * height)
+        lane = dr.arange(mi.UInt32, width * height)
         center = mi.Point2f(mi.Point2i(lane % width, lane // width) + offset) + 0.5
         block.put(pos=center, wavelengths=wavelengths, value=total, weight=0.0, alpha=0.0,
                   active=count > 0)

@@ -2,5 +2,17 @@
 import os
 
 import mitsuba as mi
+import numpy as np
+import pytest
 
 mi.set_variant(os.environ.get("BSBLC_TEST_VARIANT", "llvm_ad_rgb"))
+
+
+@pytest.fixture(scope="module")
+def env_file(tmp_path_factory):
+    """A tiny, strongly non-uniform environment map (an EXR file)."""
+    rng = np.random.default_rng(1)
+    data = (rng.random((8, 16, 3)) ** 3 * 4 + 0.05).astype(np.float32)
+    path = str(tmp_path_factory.mktemp("env") / "env.exr")
+    mi.Bitmap(data).write(path)
+    return path

@@ -30,16 +30,6 @@ def _single_emitter(scene: mi.Scene):
     return emitter, mi.EmitterPtr(emitter)
 
 
-@pytest.fixture(scope="module")
-def env_file(tmp_path_factory):
-    """A tiny, strongly non-uniform environment map."""
-    rng = np.random.default_rng(1)
-    data = (rng.random((8, 16, 3)) ** 3 * 4 + 0.05).astype(np.float32)
-    path = str(tmp_path_factory.mktemp("env") / "env.exr")
-    mi.Bitmap(data).write(path)
-    return path
-
-
 SCENES = {
     "area": lambda env: diffuse_box(light_size=LIGHT_HALF, occluder=False),
     "point": lambda env: diffuse_box(area_light=False, occluder=False, emitter={

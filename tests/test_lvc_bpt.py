@@ -119,15 +119,6 @@ def test_delta_light_matches_ptracer(kind):
     compare(scene, "ptracer", kind)
 
 
-@pytest.fixture(scope="module")
-def env_file(tmp_path_factory):
-    rng = np.random.default_rng(2)
-    data = (rng.random((8, 16, 3)) ** 2 * 3 + 0.1).astype(np.float32)
-    path = str(tmp_path_factory.mktemp("env") / "env.exr")
-    mi.Bitmap(data).write(path)
-    return path
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["directional", "constant", "envmap"])
 def test_infinite_light_matches_path(kind, env_file):

@@ -308,14 +308,20 @@ class RecursiveMIS:
                     * (dVCM_z + dVC_z * self.h(pdf_z_rev)))
         return w_light, w_camera
 
-    def weight_light_tracing(self, light) -> mi.Float:
+    def weight_light_tracing(self, light, paths: Paths = None) -> mi.Float:
         """t = 1: light vertex x1 connected to the camera."""
         y, dVCM, dVC = light[1]
         to_cam = dr.normalize(mi.Point3f(self.sensor.world_transform().translation()) - y.p)
         wo = y.to_local(to_cam)
-        pdf_rev = reverse_pdf(y.bsdf(), self.ctx_light, y, wo, True)
+        bsdf = y.bsdf()
+        pdf_rev = reverse_pdf(bsdf, self.ctx_light, y, wo, True)
+        dVCM = self.light_tracing_dVCM(y, bsdf, to_cam, wo, dVCM, paths)
         w_light = self.h(self.camera_pdf_a(y) / self.light_paths) * (dVCM + dVC * self.h(pdf_rev))
         return mis.weight_from_sums(w_light, 0.0)
+
+    def light_tracing_dVCM(self, y, bsdf, to_cam, wo, dVCM, paths):
+        """dVCM of x1 in the light-tracing weight: as stored (test_mis_bslc.py adds a patch)."""
+        return dVCM
 
     def weights(self, paths: Paths) -> np.ndarray:
         """Weights ``(k + 1, n)`` indexed by s."""

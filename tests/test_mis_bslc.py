@@ -29,7 +29,6 @@ import pytest
 import bsblc_mi  # noqa: F401  (registers lvc_bpt and bslc_bpt)
 from bsblc_mi import mis
 from bsblc_mi.bslc import BSLCTechnique
-from bsblc_mi.lvc_bpt import reverse_pdf
 from bsblc_mi.vertex_cache import LightVertices
 
 from _stats import diffuse_box
@@ -183,24 +182,18 @@ class BSLCRecursiveMIS(RecursiveMIS):
                 states[i] = (dVCM * self.h(dist2) / self.h(cos_hit), dVC / self.h(cos_hit))
         return states
 
-    def weight_light_tracing(self, light, paths: Paths = None) -> mi.Float:
-        y, dVCM, dVC = light[1]
-        to_cam = dr.normalize(mi.Point3f(self.sensor.world_transform().translation()) - y.p)
-        wo = y.to_local(to_cam)
-        bsdf = y.bsdf()
-        pdf_rev = reverse_pdf(bsdf, self.ctx_light, y, wo, True)
-        if 3 in self.patches and paths is not None and paths.k >= 3:
-            # Patch 3 (connect_to_camera): x1 eligible with w' toward the camera, its predecessor
-            # x2 a surface (path_length > 1).
-            tech = self.tech
-            si_eye = mi.SurfaceInteraction3f(y)
-            si_eye.wi = wo
-            at_z, alpha = tech.eligible(si_eye, bsdf, mi.Bool(True))
-            lobe = tech.make_lobe(y, to_cam, alpha)
-            p = tech.prob_at(lobe, si_eye, bsdf, position(paths, 2), at_z)
-            dVCM = dr.select(at_z, dVCM * (1.0 + tech.split_count(p)), dVCM)
-        w_light = self.h(self.camera_pdf_a(y) / self.light_paths) * (dVCM + dVC * self.h(pdf_rev))
-        return mis.weight_from_sums(w_light, 0.0)
+    def light_tracing_dVCM(self, y, bsdf, to_cam, wo, dVCM, paths):
+        if 3 not in self.patches or paths is None or paths.k < 3:
+            return dVCM
+        # Patch 3 (connect_to_camera): x1 eligible with w' toward the camera, its predecessor x2
+        # a surface (path_length > 1).
+        tech = self.tech
+        si_eye = mi.SurfaceInteraction3f(y)
+        si_eye.wi = wo
+        at_z, alpha = tech.eligible(si_eye, bsdf, mi.Bool(True))
+        lobe = tech.make_lobe(y, to_cam, alpha)
+        p = tech.prob_at(lobe, si_eye, bsdf, position(paths, 2), at_z)
+        return dr.select(at_z, dVCM * (1.0 + tech.split_count(p)), dVCM)
 
     def weights(self, paths: Paths) -> np.ndarray:
         """Weights ``(k + 2, n)``: s = 0..k, then the BSLC technique."""
@@ -304,6 +297,20 @@ def _length3_split(scenes, alpha, lobe, kind):
     return scene, tech, paths, eligible, oracle, ok, rec, eye, z, y, y_si, at_z, lobe_z, p
 
 
+def kernel_connections(scene, tech, kind, rec, eye, z, y, lobe_z, at_z, runs) -> dict:
+    """``LVCBPTIntegrator.connect`` of the split (z, y) for each ``(name, debug_technique,
+    roulette_p)`` of ``runs``: {name: per-lane value (float64, first channel)}."""
+    out = {}
+    for name, debug, roulette_p in runs:
+        integ = mi.load_dict({"type": "bslc_bpt", "mis": kind, "debug_technique": debug})
+        integ.technique = tech
+        out[name] = np.asarray(integ.connect(
+            scene, z, z.bsdf(), mi.Spectrum(1.0), eye[1][0], eye[1][1], mi.UInt32(1), y,
+            z.wavelengths, rec.ctx, rec.ctx_light, mi.Bool(True), lobe_z, at_z, roulette_p),
+            dtype=np.float64)[0]
+    return out
+
+
 @pytest.mark.parametrize("lobe,kind", [("bound", "balance"), ("true", "power")])
 def test_kernel_connect_with_bslc(scenes, lobe, kind):
     """``LVCBPTIntegrator.connect`` (the kernel's own code) with ``bslc_lobe``: the uniform
@@ -313,16 +320,9 @@ def test_kernel_connect_with_bslc(scenes, lobe, kind):
     alpha = 0.05
     scene, tech, paths, eligible, oracle, ok, rec, eye, z, y, y_si, at_z, lobe_z, p = \
         _length3_split(scenes, alpha, lobe, kind)
-    out = {}
-    runs = (("uniform", "", None), ("uniform_raw", "connection", None),
-            ("roulette", "", p), ("roulette_raw", "bslc", p))
-    for name, debug, roulette_p in runs:
-        integ = mi.load_dict({"type": "bslc_bpt", "mis": kind, "debug_technique": debug})
-        integ.technique = tech
-        out[name] = np.asarray(integ.connect(
-            scene, z, z.bsdf(), mi.Spectrum(1.0), eye[1][0], eye[1][1], mi.UInt32(1), y,
-            z.wavelengths, rec.ctx, rec.ctx_light, mi.Bool(True), lobe_z, at_z, roulette_p),
-            dtype=np.float64)[0]
+    out = kernel_connections(scene, tech, kind, rec, eye, z, y, lobe_z, at_z,
+                             (("uniform", "", None), ("uniform_raw", "connection", None),
+                              ("roulette", "", p), ("roulette_raw", "bslc", p)))
     lanes = paths.valid & ok & eligible & (out["uniform_raw"] > 0) & (out["roulette_raw"] > 0)
     assert lanes.sum() >= 100
     np.testing.assert_allclose(out["uniform"][lanes] / out["uniform_raw"][lanes],
@@ -342,14 +342,8 @@ def test_kernel_debug_bslc_is_unweighted(scenes, kind):
     alpha = 0.05
     scene, tech, paths, eligible, _, ok, rec, eye, z, y, y_si, at_z, lobe_z, p = \
         _length3_split(scenes, alpha, "bound", kind)
-    out = {}
-    for name, debug, roulette_p in (("contrib", "connection", None), ("raw", "bslc", p)):
-        integ = mi.load_dict({"type": "bslc_bpt", "mis": kind, "debug_technique": debug})
-        integ.technique = tech
-        out[name] = np.asarray(integ.connect(
-            scene, z, z.bsdf(), mi.Spectrum(1.0), eye[1][0], eye[1][1], mi.UInt32(1), y,
-            z.wavelengths, rec.ctx, rec.ctx_light, mi.Bool(True), lobe_z, at_z, roulette_p),
-            dtype=np.float64)[0]
+    out = kernel_connections(scene, tech, kind, rec, eye, z, y, lobe_z, at_z,
+                             (("contrib", "connection", None), ("raw", "bslc", p)))
     lanes = paths.valid & ok & eligible & (out["contrib"] > 0)
     assert lanes.sum() >= 100
     n_p = tech.n_light * np.asarray(p, dtype=np.float64)[lanes]

@@ -34,7 +34,8 @@ def test_offsets_scale_with_the_scene(scale):
     """With floor = the scene extent, a scaled scene's offsets are the unscaled ones, scaled
     (Mitsuba's would be ~9e-5 absolute, as large as the scene at 1e-4)."""
     d = mi.Vector3f(0.0, 0.6, 0.8)
-    base = rays.offset_origin(interactions().p, interactions().n, d, 1.0) - interactions().p
+    unit = interactions()
+    base = rays.offset_origin(unit.p, unit.n, d, 1.0) - unit.p
     si = interactions(scale)
     scaled = rays.offset_origin(si.p, si.n, d, scale) - si.p
     assert np.allclose(np.asarray(scaled) / scale, np.asarray(base), rtol=1e-3, atol=1e-12)
