@@ -27,6 +27,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import mis as _mis
+from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
 from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
@@ -300,7 +301,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         exceed ``memory_budget_mb``. Fewer light paths only change the techniques' counts, which
         the MIS weights and the light-tracing scale take into account."""
         wanted = n_pixels * self.light_paths
-        bytes_per_path = 2.0 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 8)
+        bytes_per_path = 2.0 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 4)
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
         if cap < wanted:
             mi.Log(mi.LogLevel.Info, f"{self.name}: {cap} light paths per pass instead of {wanted} "
@@ -454,7 +455,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(pass_seed ^ 0x63616D65, size)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
-        v = dr.gather(LightVertices, cache.vertices, dr.arange(mi.UInt32, size))
+        v = cache.gather(dr.arange(mi.UInt32, size))
         si = v.interaction(wavelengths, time)
         ds, importance = sensor.sample_direction(si, sampler.next_2d())
         active = (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
@@ -505,8 +506,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         lanes = dr.compress(active)
         if dr.width(lanes) == 0:
             return
-        key = (mi.UInt64(dr.gather(mi.UInt32, pixel, lanes)) << 32) | mi.UInt64(lanes)
-        order = dr.gather(mi.UInt32, lanes, dr.argsort(key))
+        # A stable sort by pixel keeps each pixel's splats in lane (cache) order.
+        order = dr.gather(mi.UInt32, lanes, dr.argsort(dr.gather(mi.UInt32, pixel, lanes)))
         total, count = sum_per_group(dr.gather(type(value), value, order),
                                      dr.gather(mi.UInt32, pixel, order), width * height)
         lane = dr.arange(mi.UInt32, width * height)
@@ -543,6 +544,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         wavelengths = ray.wavelengths
         cache_size = dr.opaque(mi.UInt32, size)
         mean_connections = dr.opaque(mi.Float, size / n_light)  # E[n_c] = |C| / N
+        # Cache picks (cache_pick). Opaque seed: a literal would recompile the kernel every pass.
+        pick_seed = dr.opaque(mi.UInt32, pass_seed ^ 0x70696B73)
 
         # Loop state
         beta = mi.Spectrum(ray_weight)           # eye subpath throughput
@@ -650,9 +653,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             k = mi.UInt32(0)
             while dr.hint(k < n_c, label="lvc_bpt cache connections"):
                 conn = k < n_c
-                j = dr.minimum(mi.UInt32(sampler.next_1d(conn) * mi.Float(cache_size)),
-                               cache_size - 1)
-                y = dr.gather(LightVertices, cache.vertices, j, conn)
+                y = cache.gather(self.cache_pick(pick_seed, idx, depth, k, cache_size), conn)
                 L_conn[conn] += self.connect(scene, si, bsdf, beta, dVCM, dVC, depth, y,
                                              wavelengths, ctx, ctx_light, conn, lobe_here, at_z)
                 k += 1
@@ -684,6 +685,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             self.roulette_connections(scene, cache, size, eye_records, eye_alpha, eye_ok, pos,
                                       wavelengths, time, pass_seed,
                                       eye_blocks.get("bslc", eye_blocks.get("all")), stats)
+
+    @staticmethod
+    def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,
+                   cache_size: mi.UInt32) -> mi.UInt32:
+        """Uniformly drawn cache vertex of connection ``k`` at eye depth ``depth`` of ``lane``
+        [ALGORITHM.md 1]: ``floor(hash |C| / 2^32)`` (``mul_hi``), uniform to 2^-32 at any cache
+        size, where a float32 ``u |C|`` would skip indices above 2^24 (a 16 M-vertex cache)."""
+        return dr.mul_hi(_rng.hash4(seed, lane, depth, k), cache_size)
 
     def roulette_connections(self, scene, cache, size, eye_records, eye_alpha, eye_ok, pos,
                              wavelengths, time, pass_seed, block, stats) -> None:

@@ -385,13 +385,13 @@ def test_unlimited_depth_matches_deep_fixed():
     scene = mi.load_dict(closed_box(ball=False))
     rr = integrator("lvc_bpt", max_depth=-1, rr_depth=1)
     deep = integrator("lvc_bpt", max_depth=48, rr_depth=48)
-    k = 6
+    k = 16
     a = np.stack([render(scene, rr, seed=s, spp=2) for s in range(k)])
     assert_finite(a[-1], rr, "max_depth=-1")
     b = np.stack([render(scene, deep, seed=100 + s, spp=2) for s in range(k)])
     assert_finite(b[-1], deep, "max_depth=48")
     assert np.isfinite(a).all() and np.isfinite(b).all()
-    assert_regions_agree(a, b, "lvc_bpt_rr_vs_deep", blocks=(2, 2), max_detectable_rel=0.12)
+    assert_regions_agree(a, b, "lvc_bpt_rr_vs_deep", blocks=(2, 2), max_detectable_rel=0.08)
 
 
 def test_unlimited_depth_bslc_finite():
