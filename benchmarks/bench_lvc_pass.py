@@ -128,6 +128,50 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
     return out
 
 
+def work_counts(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[str, float]:
+    """Work of one lvc_bpt pass, counted by wrapping the integrator's ``scatter`` and ``connect``
+    on this instance with device-side counters (an untimed pass): eye and light subpath
+    vertices that spawn a ray, and cache connections tested.
+
+    From them, the rays of a pass: ``path`` traces per pixel one camera ray and, per eye vertex,
+    one continuation and one shadow ray (NEE), like the eye subpaths here; lvc_bpt adds one ray
+    per light subpath and light vertex, one shadow ray per cached vertex (light tracing) and
+    one per connection. Their ratio bounds the pass-time ratio from below where rays dominate
+    (each costs about the same in both)."""
+    counts = {"eye": dr.zeros(mi.UInt32, 1), "light": dr.zeros(mi.UInt32, 1),
+              "connections": dr.zeros(mi.UInt32, 1)}
+    scatter, connect = integrator.scatter, integrator.connect
+
+    def count(key, active):
+        dr.scatter_reduce(dr.ReduceOp.Add, counts[key], mi.UInt32(1), mi.UInt32(0), active)
+
+    def counted_scatter(*a, **kw):
+        out = scatter(*a, **kw)
+        count("light" if kw.get("adjoint") else "eye", out[-1])
+        return out
+
+    def counted_connect(*a, **kw):
+        count("connections", a[11])  # connect(scene, z, bsdf, beta, dVCM, dVC, depth, y, ...)
+        return connect(*a, **kw)
+
+    integrator.scatter, integrator.connect = counted_scatter, counted_connect
+    try:
+        dr.eval(mi.render(scene, integrator=integrator, spp=1, seed=seed))
+    finally:
+        del integrator.scatter, integrator.connect
+    stats = integrator.last_stats
+    n_pixels = scene.sensors()[0].film().crop_size().x * scene.sensors()[0].film().crop_size().y
+    out = {k: float(v[0]) for k, v in counts.items()}
+    out["cache"] = float(stats["cache_vertices"])
+    out["light_paths"] = float(stats["light_paths_per_pass"])
+    out["eye_vertices"] = out["eye"] + n_pixels  # rays of the eye subpaths: camera + continuations
+    path_rays = n_pixels + 2.0 * out["eye"] + n_pixels  # camera, continuations, NEE (approx.)
+    lvc_rays = path_rays + out["light_paths"] + out["light"] + out["cache"] + out["connections"]
+    out["connections_per_eye_vertex"] = out["connections"] / max(out["eye_vertices"], 1.0)
+    out["ray_ratio"] = lvc_rays / path_rays
+    return out
+
+
 def bench_scene(name: str, res: int, passes: int, light_paths: int, seed: int,
                 stage_passes: int = 3) -> Dict:
     from bsblc_mi.compare import build_integrator, load_scene, scene_max_depth
@@ -147,6 +191,7 @@ def bench_scene(name: str, res: int, passes: int, light_paths: int, seed: int,
             out["methods"][label]["passes"].append(timed_pass(scene, integ, seed + 1 + i))
     if stage_passes:
         out["stages_ms"] = stage_split(scene, methods["lvc_bpt"], stage_passes, seed + 1000)
+        out["work"] = work_counts(scene, methods["lvc_bpt"], seed + 2000)
     n_pixels = res * res
     for label, m in out["methods"].items():
         walls = [p["wall_s"] for p in m["passes"]]
@@ -274,10 +319,14 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                       "hits, NEE and cache connections, `eye w/o conn.` = the same eye pass "
                       "told the cache is empty, `develop` = the films; `path` = the median path "
                       "pass above; `floor` = (light + camera + eye w/o conn.) / path, the ratio "
-                      "a pass would have if cache connections were free):", "",
+                      "a pass would have if cache connections were free; `conn. / eye vertex` = "
+                      "cache connections tested per eye subpath vertex, E[n_c] = |C| / N; `rays "
+                      "lvc/path` = the rays an lvc_bpt pass traces over those of a path pass, "
+                      "counted (work_counts): a lower bound of the pass-time ratio where rays "
+                      "dominate):", "",
                       "| scene | light | camera | eye | eye w/o conn. | develop | other | total "
-                      "| path | floor |",
-                      "|---|---|---|---|---|---|---|---|---|---|"]
+                      "| path | floor | conn. / eye vertex | rays lvc/path |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|---|"]
             for r in staged:
                 st = r["stages_ms"]
                 path_ms = r['methods']['path']['pass_ms_median']
@@ -287,7 +336,9 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                              f"{st['connect_to_camera']:.1f} | {st['trace_eye_paths']:.1f} | "
                              f"{st['eye_no_connections']:.1f} | "
                              f"{st['develop_blocks']:.1f} | {st['other']:.1f} | {st['wall']:.1f} | "
-                             f"{path_ms:.1f} | {floor:.2f} |")
+                             f"{path_ms:.1f} | {floor:.2f} | "
+                             f"{r['work']['connections_per_eye_vertex']:.2f} | "
+                             f"{r['work']['ray_ratio']:.2f} |")
             lines.append("")
     if big is not None:
         if big.get("ok"):
