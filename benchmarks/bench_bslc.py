@@ -267,7 +267,7 @@ def cache_positions(scene, integ, total: int, chunk: int, seed: int) -> mi.Point
         cache = VertexCache(int(chunk * 1.5) + 1024)
         integ.trace_light_paths(scene, table, cache, chunk, seed + k, wavelengths, t)
         size = min(cache.finish(), cache.capacity)
-        p = cache.positions(size)
+        p = cache.vertices.positions(size)
         parts.append(np.stack([p.x.numpy(), p.y.numpy(), p.z.numpy()], axis=1))
         have += size
         k += 1

@@ -184,7 +184,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         alpha = dr.gather(mi.Float, eye_alpha, lanes)
         z = z_rec.interaction(wavelengths, time)
         lobes = tech.make_lobe(z, z.to_world(z.wi), alpha)
-        positions = cache.positions(size)
+        positions = cache.vertices.positions(size)
         c = dr.zeros(mi.Float, size) + tech.c  # opaque: a new c must not recompile
         cand = self.find_candidates(positions, c, lobes, pass_seed)
         dr.eval(cand.eye, cand.light, cand.xi)
@@ -198,7 +198,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         zc = dr.gather(LightVertices, z_rec, cand.eye)
         z_si = zc.interaction(wavelengths, time)
         lobe_c = dr.gather(EyeLobe, lobes, cand.eye)
-        y = cache.gather(cand.light)
+        y = cache.vertices.gather(cand.light)
         bsdf_z = z_si.bsdf()
         p = tech.prob_at(lobe_c, z_si, bsdf_z, y.p, True)
         accept = cand.xi < p

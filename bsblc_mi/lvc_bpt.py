@@ -21,6 +21,8 @@ subpaths of different pixels can be connected; different passes draw different w
 """
 from __future__ import annotations
 
+import functools
+import gc
 import time as _time
 
 import drjit as dr
@@ -91,6 +93,44 @@ def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction
     si_rev = mi.SurfaceInteraction3f(si)
     si_rev.wi = wo_local
     return bsdf.pdf(ctx, si_rev, si.wi, active)
+
+
+def _without_gc(frozen):
+    """``frozen`` with Python's cyclic garbage collector paused during a call: collecting an
+    unrelated object (an old scene) while Dr.Jit records a frozen function can free memory
+    through a host callback, which a recording cannot hold (Dr.Jit 1.5 aborts the process)."""
+    @functools.wraps(frozen)
+    def call(*args, **kwargs):
+        enabled = gc.isenabled()
+        gc.disable()
+        try:
+            return frozen(*args, **kwargs)
+        finally:
+            if enabled:
+                gc.enable()
+    call.frozen = frozen  # n_recordings etc.
+    return call
+
+
+def _table_state(scene, *args):
+    """The emitter table's arrays, implicit inputs of the frozen kernels (``dr.freeze``): the
+    table is the argument after the scene (light kernel) or after the sensor (eye kernel)."""
+    table = next(a for a in args if isinstance(a, EmitterTable))
+    return table.kind, table.inv_area, table.cone_pdf, table.pick_pmf
+
+
+class EyePassInputs:
+    """The values of a pass that the eye kernel reads, as JIT arrays (a Dr.Jit PyTree), so that
+    its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
+    recording's key and record it again every pass."""
+
+    DRJIT_STRUCT = {"seed": mi.UInt32, "wav_sample": mi.Float, "cache_size": mi.UInt32,
+                    "mean_connections": mi.Float, "light_per_eye": mi.Float}
+
+    def __init__(self, seed=None, wav_sample=None, cache_size=None, mean_connections=None,
+                 light_per_eye=None):
+        self.seed, self.wav_sample, self.cache_size = seed, wav_sample, cache_size
+        self.mean_connections, self.light_per_eye = mean_connections, light_per_eye
 
 
 class LVCBPTIntegrator(mi.SamplingIntegrator):
@@ -170,6 +210,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._cache_guess = _CACHE_GUESS_PER_PATH
         self.technique = None  # the BSLC technique of the current render (bslc_bpt.py)
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
+        self._frozen_light = None  # light_subpaths under dr.freeze (render) ...
+        self._frozen_eye = None  # ... eye_subpaths ...
+        self._frozen_for = None  # ... for this (scene, sensor)
 
     # --- description -------------------------------------------------------------------------
     def params(self) -> dict:
@@ -217,6 +260,19 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         n_pixels = width * height
         table = EmitterTable(scene)
         self._ray_floor = offset_floor(scene)
+        if self._frozen_for is None or any(a is not b for a, b in zip(self._frozen_for,
+                                                                       (scene, sensor))):
+            # Frozen (dr.freeze): later passes replay the eye kernel's recorded launches instead
+            # of tracing it again in Python. One frozen function per scene and sensor; Dr.Jit
+            # records again where an input's layout or a Python value changes. The emitter
+            # table is not a PyTree: its arrays are the kernel's state (state_fn), and the
+            # table object stays the same (its identity is part of the recording's key).
+            self._frozen_light = _without_gc(dr.freeze(self.light_subpaths, state_fn=_table_state))
+            self._frozen_eye = _without_gc(dr.freeze(self.eye_subpaths, state_fn=_table_state))
+            self._frozen_for = (scene, sensor, table)
+        else:
+            vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
+        table = self._frozen_for[2]
         film.prepare([])
         eye_strategies = [s for s in self.strategies() if s != "light_tracing"]
         eye_blocks = {k: film.create_block() for k in
@@ -297,11 +353,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     def light_path_count(self, n_pixels: int) -> int:
         """Light subpaths of a pass: ``light_paths`` per pixel, fewer where the cache they are
-        expected to fill (the last pass's vertices per path, the sort's copy included) would
+        expected to fill (the last pass's vertices per path, with the sort's key and temporaries) would
         exceed ``memory_budget_mb``. Fewer light paths only change the techniques' counts, which
         the MIS weights and the light-tracing scale take into account."""
         wanted = n_pixels * self.light_paths
-        bytes_per_path = 2.0 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 4)
+        # The cache is allocated 25% above the guess; per slot its record, the sort key and
+        # order, and the sort's temporaries (about 16 bytes).
+        bytes_per_path = 1.25 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 24)
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
         if cap < wanted:
             mi.Log(mi.LogLevel.Info, f"{self.name}: {cap} light paths per pass instead of {wanted} "
@@ -314,11 +372,23 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         return sensor.sample_wavelengths(it, mi.Float(wav_sample))
 
     # --- 1. light subpaths ---------------------------------------------------------------
-    @dr.syntax
     def trace_light_paths(self, scene, table, cache, n_light, pass_seed, wavelengths, time):
-        """Traces the light subpaths and fills the cache [ALGORITHM.md 1 step 1, 2]."""
+        """Traces the light subpaths and fills the cache [ALGORITHM.md 1 step 1, 2] (frozen
+        where ``render`` made a frozen kernel for this scene's table, see there)."""
+        frozen = self._frozen_light if self._frozen_for and table is self._frozen_for[2] else None
+        (frozen or self.light_subpaths)(
+            scene, table, cache.buffers(), int(n_light),
+            dr.opaque(mi.UInt32, pass_seed ^ 0x6C69676B),  # a stream apart from the eye pass
+            wavelengths, float(time), self._ray_floor)
+
+    @dr.syntax
+    def light_subpaths(self, scene, table, buffers, n_light, seed, wavelengths, time, ray_floor):
+        """The light subpath kernel: every input is an argument (``dr.freeze``; ``ray_floor`` as
+        the key of the recording, its value is also ``self._ray_floor``); it appends to the cache
+        ``buffers`` (``VertexCache.buffers``)."""
+        cache = VertexCache.writer(buffers)
         sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(pass_seed ^ 0x6C69676B, n_light)  # a stream apart from the eye pass
+        sampler.seed(seed, n_light)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
         lane = dr.arange(mi.UInt32, n_light)
 
@@ -394,7 +464,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 rr_scale=rr_scale)
             prev_p = si.p
             ray = spawn_ray(si, wo_world, self._ray_floor)
-        return cache
 
     @staticmethod
     def _emitted(table, emitter, kind, ray, ps_light, wavelengths, time) -> mi.Spectrum:
@@ -455,7 +524,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(pass_seed ^ 0x63616D65, size)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
-        v = cache.gather(dr.arange(mi.UInt32, size))
+        v = cache.vertices.gather(dr.arange(mi.UInt32, size))
         si = v.interaction(wavelengths, time)
         ds, importance = sensor.sample_direction(si, sampler.next_2d())
         active = (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
@@ -525,28 +594,69 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         return dr.select(bad, 0.0, value)
 
     # --- 3. eye subpaths ---------------------------------------------------------------------
-    @dr.syntax
     def trace_eye_paths(self, scene, sensor, table, cache, size, n_light, pass_seed, wav_sample,
                         time, eye_blocks, stats) -> None:
-        """Eye subpaths with emitter hits, NEE and cache connections [ALGORITHM.md 1 step 3]."""
+        """Eye subpaths with emitter hits, NEE and cache connections [ALGORITHM.md 1 step 3],
+        put into the eye blocks (and the BSLC roulette of bslc_bpt)."""
         film = sensor.film()
         width, height = film.crop_size()
+        inputs = EyePassInputs(
+            seed=dr.opaque(mi.UInt32, pass_seed), wav_sample=mi.Float(wav_sample),
+            cache_size=dr.opaque(mi.UInt32, size),
+            mean_connections=dr.opaque(mi.Float, size / n_light),  # E[n_c] = |C| / N
+            light_per_eye=self._lp)
+        view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
+        frozen = (self._frozen_eye if self.technique is None and self._frozen_for
+                  and table is self._frozen_for[2] else None)
+        kernel = frozen or self.eye_subpaths
+        pos, wavelengths, L_hit, L_nee, L_conn, records = kernel(
+            scene, sensor, table, cache.vertices, inputs, view, float(time), self._ray_floor)
+
+        contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
+        for key, value in contributions.items():
+            contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
+        if "bslc" in eye_blocks:
+            # The roulette pass adds weight-0 values; its block needs the samples' weights too.
+            contributions["bslc"] = mi.Spectrum(0.0)
+        if "all" in eye_blocks:
+            contributions = {"all": contributions["emitter_hit"] + contributions["nee"]
+                             + contributions["connection"]}
+        for key, value in contributions.items():
+            eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
+                                alpha=1.0)
+        if self.technique is not None:
+            self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
+                                      pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),
+                                      stats)
+
+    @dr.syntax
+    def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, ray_floor):
+        """The eye subpath kernel: every input is an argument (``dr.freeze``), ``ray_floor`` too,
+        as the key of the recording (its value is also ``self._ray_floor``).
+
+        Args:
+            vertices: the cache (``PackedVertices``).
+            inputs: the pass's values (``EyePassInputs``).
+            view: (crop width, height, crop offset x, y, film width, height).
+
+        Returns:
+            (pixel positions, wavelengths, emitter-hit, NEE and connection contributions, and
+            the BSLC eye records (eye_records, eye_alpha, eye_ok) or ``()``)."""
+        width, height, offset_x, offset_y, film_w, film_h = view
         n = width * height
         sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(pass_seed, n)
+        sampler.seed(inputs.seed, n)
         ctx = mi.BSDFContext(mi.TransportMode.Radiance)
         ctx_light = mi.BSDFContext(mi.TransportMode.Importance)
         idx = dr.arange(mi.UInt32, n)
-        pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(film.crop_offset())
+        pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(offset_x, offset_y)
         pos = mi.Vector2f(pixel) + sampler.next_2d()
         ray, ray_weight = sensor.sample_ray(
-            time, mi.Float(wav_sample), pos / mi.Vector2f(film.size()), sampler.next_2d())
+            time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), sampler.next_2d())
         wavelengths = ray.wavelengths
-        cache_size = dr.opaque(mi.UInt32, size)
-        mean_connections = dr.opaque(mi.Float, size / n_light)  # E[n_c] = |C| / N
-        # Cache picks (cache_pick). Opaque seed: a literal would recompile the kernel every pass.
-        pick_seed = dr.opaque(mi.UInt32, pass_seed ^ 0x70696B73)
-
+        cache_size = inputs.cache_size
+        mean_connections = inputs.mean_connections
+        pick_seed = inputs.seed ^ 0x70696B73  # cache picks (cache_pick)
         # Loop state
         beta = mi.Spectrum(ray_weight)           # eye subpath throughput
         L_hit = mi.Spectrum(0.0)                 # s = 0 contributions
@@ -583,7 +693,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             _, importance = sensor.sample_direction(si, mi.Point2f(0.5), first)
             camera_pdf_a = importance[0] * cos_hit
             dVCM = dr.select(first, dr.select(camera_pdf_a > 0,
-                                              self.h(self._lp / camera_pdf_a), 0.0),
+                                              self.h(inputs.light_per_eye / camera_pdf_a), 0.0),
                              dr.select(valid, dVCM * self.h(dr.square(si.t)) / self.h(cos_hit),
                                        dVCM))
             dVC = dr.select(valid & ~first, dVC / self.h(cos_hit), dVC)
@@ -653,7 +763,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             k = mi.UInt32(0)
             while dr.hint(k < n_c, label="lvc_bpt cache connections"):
                 conn = k < n_c
-                y = cache.gather(self.cache_pick(pick_seed, idx, depth, k, cache_size), conn)
+                y = vertices.gather(self.cache_pick(pick_seed, idx, depth, k, cache_size), conn)
                 L_conn[conn] += self.connect(scene, si, bsdf, beta, dVCM, dVC, depth, y,
                                              wavelengths, ctx, ctx_light, conn, lobe_here, at_z)
                 k += 1
@@ -669,22 +779,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             prev = mi.Interaction3f(si)
             ray = spawn_ray(si, wo_world, self._ray_floor)
 
-        contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
-        for key, value in contributions.items():
-            contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
-        if "bslc" in eye_blocks:
-            # The roulette pass adds weight-0 values; its block needs the samples' weights too.
-            contributions["bslc"] = mi.Spectrum(0.0)
-        if "all" in eye_blocks:
-            contributions = {"all": contributions["emitter_hit"] + contributions["nee"]
-                             + contributions["connection"]}
-        for key, value in contributions.items():
-            eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
-                                alpha=1.0)
-        if use_bslc:
-            self.roulette_connections(scene, cache, size, eye_records, eye_alpha, eye_ok, pos,
-                                      wavelengths, time, pass_seed,
-                                      eye_blocks.get("bslc", eye_blocks.get("all")), stats)
+        records = (eye_records, eye_alpha, eye_ok) if use_bslc else ()
+        return pos, wavelengths, L_hit, L_nee, L_conn, records
 
     @staticmethod
     def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,

@@ -113,6 +113,32 @@ def bytes_per_vertex() -> int:
     return 4 * _words()
 
 
+class PackedVertices:
+    """The cache's vertices, packed (see ``VertexCache``), in light-path order: a Dr.Jit PyTree,
+    so that frozen kernels (``dr.freeze``) take it as an input.
+
+    Args:
+        data: the packed records, seven 4-word packets per slot.
+        order: the slot of the i-th vertex.
+    """
+
+    DRJIT_STRUCT = {"data": mi.Float, "order": mi.UInt32}
+
+    def __init__(self, data=None, order=None):
+        self.data, self.order = data, order
+
+    def gather(self, index: mi.UInt32, active=True) -> LightVertices:
+        """The vertices ``index`` (packet gathers)."""
+        packets = _words() // 4
+        slot = dr.gather(mi.UInt32, self.order, index, active)
+        return unpack([dr.gather(mi.Vector4f, self.data, slot * packets + q, active)
+                       for q in range(packets)])
+
+    def positions(self, size: int) -> mi.Point3f:
+        """Positions of the first ``size`` vertices."""
+        return self.gather(dr.arange(mi.UInt32, size)).p
+
+
 class VertexCache:
     """A fixed-capacity cache filled with ``dr.scatter_inc`` (compact slots, any order), read in
     light-path order (``finish``) so that it does not depend on thread scheduling.
@@ -130,15 +156,30 @@ class VertexCache:
     def __init__(self, capacity: int):
         self.capacity = int(capacity)
         self._packets = _words() // 4
-        # Uninitialised: only appended slots are read, so zeroing would be wasted.
-        self.data = dr.empty(mi.Float, self.capacity * _words())
+        # Uninitialised: only appended slots are read, so zeroing would be wasted. The order
+        # has one entry for an empty cache, whose reads are all masked.
+        self.vertices = PackedVertices(dr.empty(mi.Float, self.capacity * _words()),
+                                       dr.zeros(mi.UInt32, 1))
         self.paths = dr.empty(mi.UInt32, self.capacity)  # sort keys (append)
-        # Slot of the i-th vertex in light-path order (finish); one entry for an empty cache,
-        # whose reads are all masked.
-        self.order = dr.zeros(mi.UInt32, 1)
         self.counter = mi.UInt32(0)  # one-element atomic counter
-        # Opaque: the capacity changes from pass to pass and must not recompile the light pass.
+        # Evaluated buffers: a frozen light kernel (dr.freeze) takes them as inputs. Opaque
+        # capacity: it changes from pass to pass and must not recompile the light pass.
+        dr.make_opaque(self.vertices.data, self.paths, self.counter)
         self._capacity = dr.opaque(mi.UInt32, self.capacity)
+
+    def buffers(self) -> tuple:
+        """The arrays ``append`` writes (data, sort keys, counter, capacity): the inputs of a
+        frozen light kernel, which appends through ``VertexCache.writer(buffers)``."""
+        return self.vertices.data, self.paths, self.counter, self._capacity
+
+    @classmethod
+    def writer(cls, buffers: tuple) -> "VertexCache":
+        """A cache object that appends into ``buffers`` (``buffers()`` of another)."""
+        cache = cls.__new__(cls)
+        cache._packets = _words() // 4
+        cache.vertices = PackedVertices(buffers[0], None)
+        cache.paths, cache.counter, cache._capacity = buffers[1:]
+        return cache
 
     def append(self, v: LightVertices, active: mi.Bool, path: mi.UInt32) -> None:
         """Appends the active lanes' vertices; lanes past the capacity are counted, not written.
@@ -148,18 +189,8 @@ class VertexCache:
         slot = dr.scatter_inc(self.counter, mi.UInt32(0), active)
         ok = active & (slot < self._capacity)
         for q, packet in enumerate(pack(v)):
-            dr.scatter(self.data, packet, slot * self._packets + q, ok)
+            dr.scatter(self.vertices.data, packet, slot * self._packets + q, ok)
         dr.scatter(self.paths, path, slot, ok)
-
-    def gather(self, index: mi.UInt32, active=True) -> LightVertices:
-        """The vertices ``index`` (in light-path order, after ``finish``): packet gathers."""
-        slot = dr.gather(mi.UInt32, self.order, index, active)
-        return unpack([dr.gather(mi.Vector4f, self.data, slot * self._packets + q, active)
-                       for q in range(self._packets)])
-
-    def positions(self, size: int) -> mi.Point3f:
-        """Positions of the first ``size`` vertices."""
-        return self.gather(dr.arange(mi.UInt32, size)).p
 
     def finish(self) -> int:
         """Evaluates the cache, puts it in (path, path length) order, and returns the number of
@@ -169,10 +200,11 @@ class VertexCache:
         The order is a stable sort of the used slots by light path alone (32-bit keys over the
         used slots take half the time of (path, length) keys over the whole capacity), kept as
         an index: moving the records costs more than one more gather per read."""
-        dr.eval(self.data, self.paths, self.counter)
+        dr.eval(self.vertices.data, self.paths, self.counter)
         size = int(self.counter[0])
         if 0 < size <= self.capacity:
-            self.order = dr.argsort(dr.gather(mi.UInt32, self.paths, dr.arange(mi.UInt32, size)))
-            dr.eval(self.order)
+            self.vertices.order = dr.argsort(
+                dr.gather(mi.UInt32, self.paths, dr.arange(mi.UInt32, size)))
+            dr.eval(self.vertices.order)
         self.paths = None
         return size
