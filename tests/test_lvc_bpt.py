@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -198,6 +199,37 @@ def test_same_seed_same_image(box_scene):
     c = np.asarray(mi.render(box_scene, integrator=integ, spp=2, seed=6))
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+def render_frozen_and_traced(scenes, spp: int = 4, seed: int = 3):
+    """Renders each scene with one integrator whose kernels are frozen (dr.freeze, the default)
+    and with a fresh integrator per scene with freezing off; returns both lists and the first."""
+    frozen = load_integrator("lvc_bpt", max_depth=DEPTH)
+    with_freezing = [np.asarray(mi.render(s, integrator=frozen, spp=spp, seed=seed))
+                     for s in scenes]
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        traced = [np.asarray(mi.render(s, integrator=load_integrator("lvc_bpt", max_depth=DEPTH),
+                                       spp=spp, seed=seed)) for s in scenes]
+    return with_freezing, traced, frozen
+
+
+def test_frozen_kernels_match_traced_kernels():
+    """The frozen light and eye kernels replay each pass with its own inputs (seed, cache and
+    its size, which differs from pass to pass): bit-identical to tracing them every pass, also
+    for a second scene (and a crop window) rendered by the same integrator, and recorded once
+    per scene and input layout, not once per pass."""
+    box = mi.cornell_box()
+    box["sensor"]["film"].update({"width": 24, "height": 20, "crop_offset_x": 3,
+                                  "crop_offset_y": 5, "crop_width": 15, "crop_height": 11})
+    scenes = [example("glossy_caustic"), mi.load_dict(box)]
+    with_freezing, traced, integ = render_frozen_and_traced(scenes, spp=6)
+    for a, b in zip(with_freezing, traced):
+        assert a.shape == b.shape and np.array_equal(a, b), float(np.abs(a - b).max())
+    for kernel in (integ._frozen_light, integ._frozen_eye):
+        assert 1 <= kernel.frozen.n_recordings <= 2  # the last scene's; 2: the first pass's layout
+    for _ in range(5):  # more passes of the same scene: replayed
+        mi.render(scenes[-1], integrator=integ, spp=2, seed=9)
+    assert integ._frozen_eye.frozen.n_recordings <= 2
 
 
 @pytest.mark.parametrize("key,value", [
