@@ -155,8 +155,9 @@ def work_counts(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[s
         return connect(*a, **kw)
 
     integrator.scatter, integrator.connect = counted_scatter, counted_connect
-    try:
-        dr.eval(mi.render(scene, integrator=integrator, spp=1, seed=seed))
+    try:  # traced kernels: a frozen one would replay without calling the wrappers
+        with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+            dr.eval(mi.render(scene, integrator=integrator, spp=1, seed=seed))
     finally:
         del integrator.scatter, integrator.connect
     stats = integrator.last_stats
