@@ -112,13 +112,6 @@ def _without_gc(frozen):
     return call
 
 
-def _table_state(scene, *args):
-    """The emitter table's arrays, implicit inputs of the frozen kernels (``dr.freeze``): the
-    table is the argument after the scene (light kernel) or after the sensor (eye kernel)."""
-    table = next(a for a in args if isinstance(a, EmitterTable))
-    return table.kind, table.inv_area, table.cone_pdf, table.pick_pmf
-
-
 class EyePassInputs:
     """The values of a pass that the eye kernel reads, as JIT arrays (a Dr.Jit PyTree), so that
     its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
@@ -267,8 +260,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # records again where an input's layout or a Python value changes. The emitter
             # table is not a PyTree: its arrays are the kernel's state (state_fn), and the
             # table object stays the same (its identity is part of the recording's key).
-            self._frozen_light = _without_gc(dr.freeze(self.light_subpaths, state_fn=_table_state))
-            self._frozen_eye = _without_gc(dr.freeze(self.eye_subpaths, state_fn=_table_state))
+            self._frozen_light = _without_gc(dr.freeze(self.light_subpaths,
+                                                       state_fn=self._kernel_state))
+            self._frozen_eye = _without_gc(dr.freeze(self.eye_subpaths,
+                                                     state_fn=self._kernel_state))
             self._frozen_for = (scene, sensor, table)
         else:
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
@@ -361,6 +356,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # order, and the sort's temporaries (about 16 bytes).
         bytes_per_path = 1.25 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 24)
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
+        # Rounded down to 4 significant bits: a count that changes every pass would record the
+        # frozen kernels again every pass (the count is part of their key).
+        cap = cap >> max(cap.bit_length() - 4, 0) << max(cap.bit_length() - 4, 0)
         if cap < wanted:
             mi.Log(mi.LogLevel.Info, f"{self.name}: {cap} light paths per pass instead of {wanted} "
                    f"to keep the cache within memory_budget_mb = {self.memory_budget_mb:g}")
@@ -370,6 +368,15 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """The pass's wavelengths and their sensor weight, the same for every lane."""
         it = dr.zeros(mi.SurfaceInteraction3f, 1)
         return sensor.sample_wavelengths(it, mi.Float(wav_sample))
+
+    def _kernel_state(self, *args, **kwargs) -> tuple:
+        """The implicit inputs of the frozen kernels (``dr.freeze``'s ``state_fn``): the arrays
+        of the emitter table (an argument) and of the BSLC technique (``self.technique``)."""
+        table = next(a for a in args if isinstance(a, EmitterTable))
+        state = (table.kind, table.inv_area, table.cone_pdf, table.pick_pmf)
+        if self.technique is not None:
+            state += (self.technique.table, self.technique.c, self.technique.n_light)
+        return state
 
     # --- 1. light subpaths ---------------------------------------------------------------
     def trace_light_paths(self, scene, table, cache, n_light, pass_seed, wavelengths, time):
@@ -606,11 +613,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             mean_connections=dr.opaque(mi.Float, size / n_light),  # E[n_c] = |C| / N
             light_per_eye=self._lp)
         view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
-        frozen = (self._frozen_eye if self.technique is None and self._frozen_for
-                  and table is self._frozen_for[2] else None)
-        kernel = frozen or self.eye_subpaths
-        pos, wavelengths, L_hit, L_nee, L_conn, records = kernel(
-            scene, sensor, table, cache.vertices, inputs, view, float(time), self._ray_floor)
+        frozen = self._frozen_eye if self._frozen_for and table is self._frozen_for[2] else None
+        tech = self.technique
+        pos, wavelengths, L_hit, L_nee, L_conn, records = (frozen or self.eye_subpaths)(
+            scene, sensor, table, cache.vertices, inputs, view, float(time), self._ray_floor,
+            tech and (tech.lobe_kind, tech.alpha_max))
+        if dr.width(L_hit) != width * height:  # a replay with a wrong launch size (dr.freeze)
+            raise RuntimeError(
+                f"{self.name}: the frozen eye kernel returned {dr.width(L_hit)} samples for "
+                f"{width * height} pixels; render with dr.set_flag(dr.JitFlag.KernelFreezing, "
+                "False) and report the scene")
 
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
         for key, value in contributions.items():
@@ -630,9 +642,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                       stats)
 
     @dr.syntax
-    def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, ray_floor):
-        """The eye subpath kernel: every input is an argument (``dr.freeze``), ``ray_floor`` too,
-        as the key of the recording (its value is also ``self._ray_floor``).
+    def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, ray_floor,
+                     technique_key):
+        """The eye subpath kernel: every input is an argument (``dr.freeze``), or an array of
+        the BSLC technique (``_kernel_state``). ``ray_floor`` and ``technique_key`` (None, or
+        the technique's lobe and largest roughness) are keys of the recording; their values are
+        also ``self._ray_floor`` and ``self.technique``'s.
 
         Args:
             vertices: the cache (``PackedVertices``).

@@ -214,6 +214,20 @@ def test_same_seed_same_image(glossy, backend):
     assert not np.array_equal(a, c)
 
 
+def test_frozen_eye_kernel_matches_traced(glossy):
+    """The frozen eye kernel (dr.freeze) takes the technique's arrays as state: with the
+    automatic c, which changes every pass, its replays give the bits of traced kernels."""
+    scene = glossy(0.01)
+    integ = mi.load_dict({"type": "bslc_bpt"})
+    a = np.asarray(mi.render(scene, integrator=integ, seed=4, spp=4))
+    assert integ._frozen_eye.frozen.n_recordings >= 1
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        b = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "bslc_bpt"}), seed=4,
+                                 spp=4))
+    assert integ.last_stats["accepted"] > 0
+    np.testing.assert_array_equal(a, b)
+
+
 # ------------------------------------------------------------------------------------------------
 # 9. Strategy images
 
