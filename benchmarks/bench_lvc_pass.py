@@ -26,7 +26,9 @@ cache's share of it.
     python3 benchmarks/bench_lvc_pass.py --scenes glossy_caustic --passes 4 --res 64
     python3 benchmarks/bench_lvc_pass.py --only-big            # only the 10 M vertex check
 
-The machine may be shared: only the ratios measured in one run, interleaved, are meaningful.
+Each scene is measured in a child process of its own: in one process, a scene's timings
+depended on the scenes measured before it. The machine may be shared: only the ratios measured
+in one run, interleaved, are meaningful.
 """
 from __future__ import annotations
 
@@ -136,8 +138,8 @@ def work_counts(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[s
     From them, the rays of a pass: ``path`` traces per pixel one camera ray and, per eye vertex,
     one continuation and one shadow ray (NEE), like the eye subpaths here; lvc_bpt adds one ray
     per light subpath and light vertex, one shadow ray per cached vertex (light tracing) and
-    one per connection. Their ratio bounds the pass-time ratio from below where rays dominate
-    (each costs about the same in both)."""
+    one per connection. Their ratio is what the pass-time ratio tends to where rays dominate;
+    most added rays are shadow rays, which cost less than closest-hit rays."""
     counts = {"eye": dr.zeros(mi.UInt32, 1), "light": dr.zeros(mi.UInt32, 1),
               "connections": dr.zeros(mi.UInt32, 1)}
     scatter, connect = integrator.scatter, integrator.connect
@@ -263,6 +265,20 @@ def big_check(scene_name: str, res: int, light_paths: int, max_depth: Optional[i
     return out
 
 
+def run_scene_child(name: str, argv) -> Dict:
+    """``bench_scene`` of one scene in a child process: in one process, each scene's timings
+    depended on the scenes measured before it (``path`` on cornell_box: 7.9 ms a pass alone,
+    9.4 to 12.8 ms after other scenes' renders)."""
+    cmd = [sys.executable, os.path.abspath(__file__)] + list(
+        sys.argv[1:] if argv is None else argv) + ["--scene-child", name]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("SCENE_JSON ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"benchmark of {name} failed ({proc.returncode}): "
+                           f"{proc.stderr.strip()[-800:]}")
+    return json.loads(lines[-1][len("SCENE_JSON "):])
+
+
 def run_big_child(args) -> Dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--variant", args.variant, "--big-child",
            "--big-scene", args.big_scene, "--big-res", str(args.big_res), "--big-light-paths", str(args.big_light_paths),
@@ -323,8 +339,8 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                       "a pass would have if cache connections were free; `conn. / eye vertex` = "
                       "cache connections tested per eye subpath vertex, E[n_c] = |C| / N; `rays "
                       "lvc/path` = the rays an lvc_bpt pass traces over those of a path pass, "
-                      "counted (work_counts): a lower bound of the pass-time ratio where rays "
-                      "dominate):", "",
+                      "counted (work_counts; most added rays are shadow rays, cheaper than "
+                      "closest-hit rays):", "",
                       "| scene | light | camera | eye | eye w/o conn. | develop | other | total "
                       "| path | floor | conn. / eye vertex | rays lvc/path |",
                       "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -383,6 +399,7 @@ def main(argv=None) -> int:
                     help="scene of the big check (point_light stores ~5 vertices per light path, "
                          "glossy_caustic ~0.35)")
     ap.add_argument("--big-child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--scene-child", help=argparse.SUPPRESS)
     ap.add_argument("--json", help="write the raw results here")
     ap.add_argument("--warm-cache", action="store_true",
                     help="use Dr.Jit's kernel cache in ~/.drjit (default: a fresh empty one, so "
@@ -412,11 +429,15 @@ def main(argv=None) -> int:
         print("BIG_JSON " + json.dumps(big_check(args.big_scene, args.big_res, args.big_light_paths,
                                                  args.big_max_depth, args.seed)), flush=True)
         return 0
+    if args.scene_child:
+        print("SCENE_JSON " + json.dumps(bench_scene(args.scene_child, args.res, args.passes,
+                                                     args.light_paths, args.seed,
+                                                     args.stage_passes)), flush=True)
+        return 0
     results = []
     if not args.only_big:
         for name in args.scenes:
-            results.append(bench_scene(name, args.res, args.passes, args.light_paths, args.seed,
-                                       args.stage_passes))
+            results.append(run_scene_child(name, argv))
             print(f"{name}: done", file=sys.stderr, flush=True)
     big = run_big_child(args) if (args.big or args.only_big) else None
     text = markdown(results, big, args)

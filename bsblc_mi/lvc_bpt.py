@@ -21,9 +21,9 @@ subpaths of different pixels can be connected; different passes draw different w
 """
 from __future__ import annotations
 
-import functools
 import gc
 import time as _time
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -95,16 +95,27 @@ def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction
     return bsdf.pdf(ctx, si_rev, si.wi, active)
 
 
-def _without_gc(frozen):
-    """``frozen`` with Python's cyclic garbage collector paused during a call: collecting an
-    unrelated object (an old scene) while Dr.Jit records a frozen function can free memory
-    through a host callback, which a recording cannot hold (Dr.Jit 1.5 aborts the process)."""
-    @functools.wraps(frozen)
-    def call(*args, **kwargs):
+def _frozen_method(owner, name: str):
+    """``owner.<name>`` under ``dr.freeze``, with ``owner._kernel_state`` as its state.
+
+    The frozen function holds ``owner`` weakly: through a bound method it would hold it in a
+    reference cycle, alive with its recordings until a garbage collection (and with them the
+    objects Dr.Jit registers, which slowed other renderers' calls down in the benchmark).
+    Python's cyclic garbage collector is paused during a call: collecting an unrelated object
+    (an old scene) while Dr.Jit records can free memory through a host callback, which a
+    recording cannot hold (Dr.Jit 1.5 aborts the process)."""
+    ref = weakref.ref(owner)
+
+    def kernel(*args):
+        return getattr(ref(), name)(*args)
+
+    frozen = dr.freeze(kernel, state_fn=lambda *args: ref()._kernel_state(*args))
+
+    def call(*args):
         enabled = gc.isenabled()
         gc.disable()
         try:
-            return frozen(*args, **kwargs)
+            return frozen(*args)
         finally:
             if enabled:
                 gc.enable()
@@ -205,7 +216,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
         self._frozen_light = None  # light_subpaths under dr.freeze (render) ...
         self._frozen_eye = None  # ... eye_subpaths ...
-        self._frozen_for = None  # ... for this (scene, sensor)
+        self._frozen_for = None  # ... for this (scene id, sensor, emitter table)
 
     # --- description -------------------------------------------------------------------------
     def params(self) -> dict:
@@ -253,18 +264,19 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         n_pixels = width * height
         table = EmitterTable(scene)
         self._ray_floor = offset_floor(scene)
-        if self._frozen_for is None or any(a is not b for a, b in zip(self._frozen_for,
-                                                                       (scene, sensor))):
-            # Frozen (dr.freeze): later passes replay the eye kernel's recorded launches instead
-            # of tracing it again in Python. One frozen function per scene and sensor; Dr.Jit
-            # records again where an input's layout or a Python value changes. The emitter
-            # table is not a PyTree: its arrays are the kernel's state (state_fn), and the
-            # table object stays the same (its identity is part of the recording's key).
-            self._frozen_light = _without_gc(dr.freeze(self.light_subpaths,
-                                                       state_fn=self._kernel_state))
-            self._frozen_eye = _without_gc(dr.freeze(self.eye_subpaths,
-                                                     state_fn=self._kernel_state))
-            self._frozen_for = (scene, sensor, table)
+        if (self._frozen_for is None or self._frozen_for[0] != id(scene)
+                or self._frozen_for[1] is not sensor):
+            # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
+            # tracing them again in Python. One pair of frozen functions per scene and sensor;
+            # Dr.Jit records again where an input's layout or a Python value changes. The
+            # emitter table is not a PyTree: its arrays are the kernels' state (_kernel_state),
+            # and the table object stays the same (its identity is part of the key). The scene
+            # is known by its id, not held: a scene holds its own integrator, and the cycle
+            # through C++ would never be collected; the sensor, held, keeps a new scene at the
+            # old one's address from matching.
+            self._frozen_light = _frozen_method(self, "light_subpaths")
+            self._frozen_eye = _frozen_method(self, "eye_subpaths")
+            self._frozen_for = (id(scene), sensor, table)
         else:
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
         table = self._frozen_for[2]
