@@ -256,7 +256,6 @@ def capture_lobes(args):
 def cache_positions(scene, integ, total: int, chunk: int, seed: int) -> mi.Point3f:
     """At least ``total`` cache vertex positions of real light subpaths, traced in chunks."""
     from bsblc_mi.emitters import EmitterTable
-    from bsblc_mi.vertex_cache import VertexCache
 
     sensor = scene.sensors()[0]
     table = EmitterTable(scene)
@@ -264,8 +263,8 @@ def cache_positions(scene, integ, total: int, chunk: int, seed: int) -> mi.Point
     t = sensor.shutter_open() + 0.5 * sensor.shutter_open_time()
     parts, have, k = [], 0, 0
     while have < total:
-        cache = VertexCache(int(chunk * 1.5) + 1024)
-        integ.trace_light_paths(scene, table, cache, chunk, seed + k, wavelengths, t)
+        cache = integ.trace_light_paths(scene, table, int(chunk * 1.5) + 1024, chunk, seed + k,
+                                        wavelengths, t)
         size = min(cache.finish(), cache.capacity)
         p = cache.vertices.positions(size)
         parts.append(np.stack([p.x.numpy(), p.y.numpy(), p.z.numpy()], axis=1))

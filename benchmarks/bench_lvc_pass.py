@@ -92,7 +92,7 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
             t0 = time.perf_counter()
             out = fn(*a, **kw)
             if key == "trace_light_paths":
-                dr.eval(a[2].vertices, a[2].counter)  # the cache
+                dr.eval(out.vertices, out.counter)  # the cache
             elif key == "connect_to_camera":
                 dr.eval(a[-2].tensor())  # the splat block
             elif key == "trace_eye_paths":

@@ -123,6 +123,20 @@ def _frozen_method(owner, name: str):
     return call
 
 
+def round_up_coarse(n: int) -> int:
+    """``n`` rounded up to 4 significant bits (at most 12.5% more): the cache capacity and the
+    light-path count are keys of the frozen kernels' recordings, and a value that changed every
+    pass would record them again every pass."""
+    shift = max(n.bit_length() - 4, 0)
+    return -(-n >> shift) << shift
+
+
+def round_down_coarse(n: int) -> int:
+    """``n`` rounded down to 4 significant bits (see ``round_up_coarse``)."""
+    shift = max(n.bit_length() - 4, 0)
+    return n >> shift << shift
+
+
 class EyePassInputs:
     """The values of a pass that the eye kernel reads, as JIT arrays (a Dr.Jit PyTree), so that
     its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
@@ -342,8 +356,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         time = sensor.shutter_open() + 0.5 * sensor.shutter_open_time()
 
         while True:
-            cache = VertexCache(max(int(n_light * self._cache_guess) + 1, 1024))
-            self.trace_light_paths(scene, table, cache, n_light, pass_seed, wavelengths, time)
+            capacity = round_up_coarse(max(int(n_light * self._cache_guess) + 1, 1024))
+            cache = self.trace_light_paths(scene, table, capacity, n_light, pass_seed,
+                                           wavelengths, time)
             size = cache.finish()
             if size <= cache.capacity:
                 break
@@ -368,9 +383,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # order, and the sort's temporaries (about 16 bytes).
         bytes_per_path = 1.25 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 24)
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
-        # Rounded down to 4 significant bits: a count that changes every pass would record the
-        # frozen kernels again every pass (the count is part of their key).
-        cap = cap >> max(cap.bit_length() - 4, 0) << max(cap.bit_length() - 4, 0)
+        cap = round_down_coarse(cap)
         if cap < wanted:
             mi.Log(mi.LogLevel.Info, f"{self.name}: {cap} light paths per pass instead of {wanted} "
                    f"to keep the cache within memory_budget_mb = {self.memory_budget_mb:g}")
@@ -391,21 +404,23 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         return state
 
     # --- 1. light subpaths ---------------------------------------------------------------
-    def trace_light_paths(self, scene, table, cache, n_light, pass_seed, wavelengths, time):
-        """Traces the light subpaths and fills the cache [ALGORITHM.md 1 step 1, 2] (frozen
-        where ``render`` made a frozen kernel for this scene's table, see there)."""
+    def trace_light_paths(self, scene, table, capacity: int, n_light: int, pass_seed: int,
+                          wavelengths, time) -> VertexCache:
+        """Traces the light subpaths into a cache of ``capacity`` slots [ALGORITHM.md 1 step 1,
+        2] (frozen where ``render`` made a frozen kernel for this scene's table, see there)."""
         frozen = self._frozen_light if self._frozen_for and table is self._frozen_for[2] else None
-        (frozen or self.light_subpaths)(
-            scene, table, cache.buffers(), int(n_light),
+        buffers = (frozen or self.light_subpaths)(
+            scene, table, int(capacity), int(n_light),
             dr.opaque(mi.UInt32, pass_seed ^ 0x6C69676B),  # a stream apart from the eye pass
             wavelengths, float(time), self._ray_floor)
+        return VertexCache(capacity, buffers)
 
     @dr.syntax
-    def light_subpaths(self, scene, table, buffers, n_light, seed, wavelengths, time, ray_floor):
-        """The light subpath kernel: every input is an argument (``dr.freeze``; ``ray_floor`` as
-        the key of the recording, its value is also ``self._ray_floor``); it appends to the cache
-        ``buffers`` (``VertexCache.buffers``)."""
-        cache = VertexCache.writer(buffers)
+    def light_subpaths(self, scene, table, capacity, n_light, seed, wavelengths, time, ray_floor):
+        """The light subpath kernel: every input is an argument (``dr.freeze``; ``capacity``,
+        ``n_light`` and ``ray_floor`` are keys of the recording, the last also
+        ``self._ray_floor``). Returns the cache's ``buffers()``."""
+        cache = VertexCache(capacity)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, n_light)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
@@ -483,6 +498,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 rr_scale=rr_scale)
             prev_p = si.p
             ray = spawn_ray(si, wo_world, self._ray_floor)
+        return cache.buffers()
 
     @staticmethod
     def _emitted(table, emitter, kind, ray, ps_light, wavelengths, time) -> mi.Spectrum:

@@ -153,33 +153,26 @@ class VertexCache:
         capacity: number of vertex slots.
     """
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, buffers: tuple = None):
+        """``buffers``: the arrays of ``buffers()`` (a cache filled by a frozen kernel, which
+        allocates them itself: writing into input arrays would copy them on every call)."""
         self.capacity = int(capacity)
         self._packets = _words() // 4
-        # Uninitialised: only appended slots are read, so zeroing would be wasted. The order
-        # has one entry for an empty cache, whose reads are all masked.
-        self.vertices = PackedVertices(dr.empty(mi.Float, self.capacity * _words()),
-                                       dr.zeros(mi.UInt32, 1))
-        self.paths = dr.empty(mi.UInt32, self.capacity)  # sort keys (append)
-        self.counter = mi.UInt32(0)  # one-element atomic counter
-        # Evaluated buffers: a frozen light kernel (dr.freeze) takes them as inputs. Opaque
-        # capacity: it changes from pass to pass and must not recompile the light pass.
-        dr.make_opaque(self.vertices.data, self.paths, self.counter)
+        if buffers is None:
+            # Uninitialised: only appended slots are read, so zeroing would be wasted.
+            buffers = (dr.empty(mi.Float, self.capacity * _words()),
+                       dr.empty(mi.UInt32, self.capacity),  # sort keys (append)
+                       mi.UInt32(0))                          # one-element atomic counter
+            dr.make_opaque(*buffers)
+        data, self.paths, self.counter = buffers
+        # The order has one entry for an empty cache, whose reads are all masked.
+        self.vertices = PackedVertices(data, dr.zeros(mi.UInt32, 1))
+        # Opaque: the capacity changes from pass to pass and must not recompile the light pass.
         self._capacity = dr.opaque(mi.UInt32, self.capacity)
 
     def buffers(self) -> tuple:
-        """The arrays ``append`` writes (data, sort keys, counter, capacity): the inputs of a
-        frozen light kernel, which appends through ``VertexCache.writer(buffers)``."""
-        return self.vertices.data, self.paths, self.counter, self._capacity
-
-    @classmethod
-    def writer(cls, buffers: tuple) -> "VertexCache":
-        """A cache object that appends into ``buffers`` (``buffers()`` of another)."""
-        cache = cls.__new__(cls)
-        cache._packets = _words() // 4
-        cache.vertices = PackedVertices(buffers[0], None)
-        cache.paths, cache.counter, cache._capacity = buffers[1:]
-        return cache
+        """The arrays ``append`` writes: records, sort keys, counter."""
+        return self.vertices.data, self.paths, self.counter
 
     def append(self, v: LightVertices, active: mi.Bool, path: mi.UInt32) -> None:
         """Appends the active lanes' vertices; lanes past the capacity are counted, not written.

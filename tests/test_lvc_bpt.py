@@ -220,7 +220,8 @@ def test_frozen_kernels_match_traced_kernels():
     per scene and input layout, not once per pass."""
     box = mi.cornell_box()
     box["sensor"]["film"].update({"width": 24, "height": 20, "crop_offset_x": 3,
-                                  "crop_offset_y": 5, "crop_width": 15, "crop_height": 11})
+                                  "crop_offset_y": 5, "crop_width": 15, "crop_height": 11,
+                                  "rfilter": {"type": "box"}})  # deterministic splats (README)
     scenes = [example("glossy_caustic"), mi.load_dict(box)]
     with_freezing, traced, integ = render_frozen_and_traced(scenes, spp=6)
     for a, b in zip(with_freezing, traced):
