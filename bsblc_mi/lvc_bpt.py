@@ -14,7 +14,9 @@ One pass, each stage one vectorized kernel:
    standard BPT weight (ALGORITHM.md 1).
 
 ``spp`` passes are rendered; the eye block averages them by its weights, the splat block is
-divided by the number of passes.
+divided by the number of passes. The light and eye kernels take every per-pass value as an
+explicit input so that they run under ``dr.freeze``: traced and recorded once per scene, then
+replayed (``render``, ``_frozen_method``).
 
 Every path of a pass shares one set of wavelengths (in spectral variants), so that eye and light
 subpaths of different pixels can be connected; different passes draw different wavelengths.
@@ -375,8 +377,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     def light_path_count(self, n_pixels: int) -> int:
         """Light subpaths of a pass: ``light_paths`` per pixel, fewer where the cache they are
-        expected to fill (the last pass's vertices per path, with the sort's key and temporaries) would
-        exceed ``memory_budget_mb``. Fewer light paths only change the techniques' counts, which
+        expected to fill (the last pass's vertices per path, with the sort's key and
+        temporaries) would exceed ``memory_budget_mb``. Fewer light paths only change the techniques' counts, which
         the MIS weights and the light-tracing scale take into account."""
         wanted = n_pixels * self.light_paths
         # The cache is allocated 25% above the guess; per slot its record, the sort key and

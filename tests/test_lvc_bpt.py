@@ -233,6 +233,27 @@ def test_frozen_kernels_match_traced_kernels():
     assert integ._frozen_eye.frozen.n_recordings <= 2
 
 
+@pytest.mark.parametrize("size", [7, 1000, 3 * 2**24 + 1])
+def test_cache_picks_are_uniform(size):
+    """The connection's cache index is uniform on [0, |C|) at any cache size: chi-square over
+    equal bins of 2^18 picks, and, above 2^24 vertices (where a float32 ``u |C|`` only yields
+    multiples of 2 or 4), every residue mod 4 as often."""
+    n = 2**18
+    lane = dr.arange(mi.UInt32, n)
+    j = LVCBPTIntegrator.cache_pick(dr.opaque(mi.UInt32, 1234), lane, mi.UInt32(lane // 4096),
+                                    mi.UInt32(lane % 3), dr.opaque(mi.UInt32, size))
+    j = np.asarray(j, np.int64)
+    assert j.min() >= 0 and j.max() < size
+    bins = min(size, 16)
+    expected = np.bincount(np.arange(size) * bins // size, minlength=bins) / size * n
+    counts = np.bincount(j * bins // size, minlength=bins)
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < {6: 22.5, 15: 37.7}[bins - 1]  # p = 0.001
+    if size > 2**24:
+        residues = np.bincount(j % 4, minlength=4) / n
+        assert np.all(np.abs(residues - 0.25) < 0.01), residues
+
+
 @pytest.mark.parametrize("key,value", [
     ("max_depth", 0), ("max_depth", -2), ("max_depth", 2.5), ("max_depth", "five"),
     ("rr_depth", 0), ("light_paths", 0), ("light_paths", -1), ("mis", "maximum"),
