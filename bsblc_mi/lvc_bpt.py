@@ -396,6 +396,15 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         it = dr.zeros(mi.SurfaceInteraction3f, 1)
         return sensor.sample_wavelengths(it, mi.Float(wav_sample))
 
+    def _recording_key(self) -> tuple:
+        """The Python values the kernels read from ``self`` (ray offset floor, parameters,
+        the BSLC technique's settings), passed to them so that a frozen kernel records again
+        where one of them changes instead of replaying a stale recording."""
+        tech = self.technique
+        return (self._ray_floor, self.max_depth, self.rr_depth, self.hide_emitters,
+                self.mis_kind, self.debug_technique,
+                tech and (tech.lobe_kind, tech.alpha_max))
+
     def _kernel_state(self, *args, **kwargs) -> tuple:
         """The implicit inputs of the frozen kernels (``dr.freeze``'s ``state_fn``): the arrays
         of the emitter table (an argument) and of the BSLC technique (``self.technique``)."""
@@ -414,14 +423,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         buffers = (frozen or self.light_subpaths)(
             scene, table, int(capacity), int(n_light),
             dr.opaque(mi.UInt32, pass_seed ^ 0x6C69676B),  # a stream apart from the eye pass
-            wavelengths, float(time), self._ray_floor)
+            wavelengths, float(time), self._recording_key())
         return VertexCache(capacity, buffers)
 
     @dr.syntax
-    def light_subpaths(self, scene, table, capacity, n_light, seed, wavelengths, time, ray_floor):
+    def light_subpaths(self, scene, table, capacity, n_light, seed, wavelengths, time, key):
         """The light subpath kernel: every input is an argument (``dr.freeze``; ``capacity``,
-        ``n_light`` and ``ray_floor`` are keys of the recording, the last also
-        ``self._ray_floor``). Returns the cache's ``buffers()``."""
+        ``n_light`` and ``key``, see ``_recording_key``, are keys of the recording). Returns the
+        cache's ``buffers()``."""
         cache = VertexCache(capacity)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, n_light)
@@ -644,10 +653,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             light_per_eye=self._lp)
         view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
         frozen = self._frozen_eye if self._frozen_for and table is self._frozen_for[2] else None
-        tech = self.technique
         pos, wavelengths, L_hit, L_nee, L_conn, records = (frozen or self.eye_subpaths)(
-            scene, sensor, table, cache.vertices, inputs, view, float(time), self._ray_floor,
-            tech and (tech.lobe_kind, tech.alpha_max))
+            scene, sensor, table, cache.vertices, inputs, view, float(time),
+            self._recording_key())
         if dr.width(L_hit) != width * height:  # a replay with a wrong launch size (dr.freeze)
             raise RuntimeError(
                 f"{self.name}: the frozen eye kernel returned {dr.width(L_hit)} samples for "
@@ -672,12 +680,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                       stats)
 
     @dr.syntax
-    def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, ray_floor,
-                     technique_key):
+    def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, key):
         """The eye subpath kernel: every input is an argument (``dr.freeze``), or an array of
-        the BSLC technique (``_kernel_state``). ``ray_floor`` and ``technique_key`` (None, or
-        the technique's lobe and largest roughness) are keys of the recording; their values are
-        also ``self._ray_floor`` and ``self.technique``'s.
+        the BSLC technique (``_kernel_state``); ``view``, ``time`` and ``key`` (see
+        ``_recording_key``) are keys of the recording.
 
         Args:
             vertices: the cache (``PackedVertices``).

@@ -231,6 +231,13 @@ def test_frozen_kernels_match_traced_kernels():
     for _ in range(5):  # more passes of the same scene: replayed
         mi.render(scenes[-1], integrator=integ, spp=2, seed=9)
     assert integ._frozen_eye.frozen.n_recordings <= 2
+    # A parameter the kernels read from the integrator is part of the recording's key.
+    integ.max_depth = 2
+    a = np.asarray(mi.render(scenes[-1], integrator=integ, spp=2, seed=9))
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        b = np.asarray(mi.render(scenes[-1], integrator=load_integrator("lvc_bpt", max_depth=2),
+                                 spp=2, seed=9))
+    assert np.array_equal(a, b)
 
 
 @pytest.mark.parametrize("size", [7, 1000, 3 * 2**24 + 1])
