@@ -280,7 +280,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         n_pixels = width * height
         table = EmitterTable(scene)
         self._ray_floor = offset_floor(scene)
-        if (self._frozen_for is None or self._frozen_for[0] != id(scene)
+        if mi.is_spectral:
+            # Traced: Dr.Jit 1.5's replays of these kernels in spectral variants gave one of two
+            # images, 1 ulp apart, from run to run (measured), which breaks bit-identical seeds.
+            self._frozen_for = None
+        elif (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
             # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
             # tracing them again in Python. One pair of frozen functions per scene and sensor;
@@ -295,7 +299,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             self._frozen_for = (id(scene), sensor, table)
         else:
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
-        table = self._frozen_for[2]
+        if self._frozen_for is not None:
+            table = self._frozen_for[2]
         film.prepare([])
         eye_strategies = [s for s in self.strategies() if s != "light_tracing"]
         eye_blocks = {k: film.create_block() for k in

@@ -217,6 +217,8 @@ def test_same_seed_same_image(glossy, backend):
 def test_frozen_eye_kernel_matches_traced(glossy):
     """The frozen eye kernel (dr.freeze) takes the technique's arrays as state: with the
     automatic c, which changes every pass, its replays give the bits of traced kernels."""
+    if mi.is_spectral:
+        pytest.skip("the kernels are traced in spectral variants (lvc_bpt.render)")
     scene = glossy(0.01)
     integ = mi.load_dict({"type": "bslc_bpt"})
     a = np.asarray(mi.render(scene, integrator=integ, seed=4, spp=4))
@@ -340,6 +342,8 @@ def converge_vs_lvc(scene, params: dict, bslc_reps, lvc_reps, name: str,
             cheaper and noisier on the glossy wall, so it gets more.
     """
     (k_b, spp_b), (k_l, spp_l) = bslc_reps, lvc_reps
+    if mi.is_spectral:  # one wavelength sample per pass (lvc_bpt.py): 4x the passes
+        spp_b, spp_l = 4 * spp_b, 4 * spp_l
     lvc_params = {k: v for k, v in params.items() if k in ("mis", "max_depth")}
     bslc = mi.load_dict({"type": "bslc_bpt", **params})
     test = _stats.render_replicas(scene, bslc, k_b, spp_b, seed=0)

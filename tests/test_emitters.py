@@ -118,6 +118,11 @@ def test_emission_pdf_matches_analytic_and_sample_ray_weight(case):
     expected = _analytic_emission_pdf(name, scene, ray, it)
     if expected is not None:
         np.testing.assert_allclose(pdf[ok], expected[ok], rtol=2e-3)
+    if mi.is_spectral:
+        # sample_ray's weight belongs to its own wavelength sample (with 1 / pdf(lambda)); the
+        # light pass re-evaluates the emission at the pass's wavelengths instead
+        # (lvc_bpt.trace_light_paths), which the spectral convergence tests check.
+        return
     # Le along the ray, from Mitsuba's evaluation routines
     if name == "area":
         si = dr.zeros(mi.SurfaceInteraction3f, N)

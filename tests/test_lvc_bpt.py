@@ -218,6 +218,8 @@ def test_frozen_kernels_match_traced_kernels():
     its size, which differs from pass to pass): bit-identical to tracing them every pass, also
     for a second scene (and a crop window) rendered by the same integrator, and recorded once
     per scene and input layout, not once per pass."""
+    if mi.is_spectral:
+        pytest.skip("the kernels are traced in spectral variants (lvc_bpt.render)")
     box = mi.cornell_box()
     box["sensor"]["film"].update({"width": 24, "height": 20, "crop_offset_x": 3,
                                   "crop_offset_y": 5, "crop_width": 15, "crop_height": 11,
@@ -298,11 +300,11 @@ def test_last_stats(name):
 def test_nonfinite_guard_zeroes_and_counts():
     """The guard behind ``nonfinite_samples``: active NaN / Inf samples become 0 and are
     counted; finite and inactive lanes are left alone."""
-    import drjit as dr
     integ = load_integrator("lvc_bpt")
     integ._nonfinite = dr.zeros(mi.UInt32, 1)
     x = mi.Float([1.0, float("nan"), float("inf"), 2.0, float("nan"), -float("inf")])
-    value = mi.Spectrum(x, mi.Float(1.0), mi.Float(1.0))
+    value = dr.full(mi.Spectrum, 1.0, 6)  # RGB or spectral: the first channel carries x
+    value[0] = x
     active = mi.Bool([True, True, True, True, False, True])
     out = np.asarray(integ.discard_nonfinite(value, active)[0])
     assert int(integ._nonfinite[0]) == 3

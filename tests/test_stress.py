@@ -333,6 +333,8 @@ def test_light_inside_closed_sphere(kind):
 
 @pytest.mark.parametrize("kind", INTEGRATORS)
 def test_zero_radiance(kind):
+    if mi.is_spectral:
+        pytest.skip("Mitsuba's spectral area emitter refuses zero radiance (no probability mass)")
     scene = mi.load_dict(floor_wall_scene(ggx(0.05), diffuse(), radiance=0.0))
     integ = integrator(kind)
     img = render(scene, integ)
@@ -386,9 +388,10 @@ def test_unlimited_depth_matches_deep_fixed():
     rr = integrator("lvc_bpt", max_depth=-1, rr_depth=1)
     deep = integrator("lvc_bpt", max_depth=48, rr_depth=48)
     k = 16
-    a = np.stack([render(scene, rr, seed=s, spp=2) for s in range(k)])
+    spp = 16 if mi.is_spectral else 2  # spectral: one wavelength sample per pass (lvc_bpt.py)
+    a = np.stack([render(scene, rr, seed=s, spp=spp) for s in range(k)])
     assert_finite(a[-1], rr, "max_depth=-1")
-    b = np.stack([render(scene, deep, seed=100 + s, spp=2) for s in range(k)])
+    b = np.stack([render(scene, deep, seed=100 + s, spp=spp) for s in range(k)])
     assert_finite(b[-1], deep, "max_depth=48")
     assert np.isfinite(a).all() and np.isfinite(b).all()
     assert_regions_agree(a, b, "lvc_bpt_rr_vs_deep", blocks=(2, 2), max_detectable_rel=0.08)
