@@ -180,6 +180,10 @@ class VertexCache:
         ``path`` (the light path's lane) is the sort key; one lane appends its vertices in
         path-length order, which the stable sort keeps."""
         slot = dr.scatter_inc(self.counter, mi.UInt32(0), active)
+        if not dr.flag(dr.JitFlag.SymbolicScope):
+            # Outside a loop (the light kernel's), the scatters below may run as separate
+            # kernels, and scatter_inc's result can be computed only once.
+            dr.eval(slot)
         ok = active & (slot < self._capacity)
         for q, packet in enumerate(pack(v)):
             dr.scatter(self.vertices.data, packet, slot * self._packets + q, ok)

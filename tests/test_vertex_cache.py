@@ -1,0 +1,72 @@
+"""The light vertex cache (vertex_cache.py): packed records, append order, overflow."""
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from bsblc_mi.vertex_cache import LightVertices, VertexCache, bytes_per_vertex, pack, unpack
+
+
+def random_vertices(n: int, rng: np.random.Generator) -> LightVertices:
+    """Vertices with random field values; integer fields include bit patterns that are NaNs as
+    float32 (a float round trip that canonicalised NaNs would change them)."""
+    def f():
+        return mi.Float(rng.standard_normal(n).astype(np.float32))
+
+    def u():
+        bits = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+        bits[: n // 4] = 0x7F800001  # a signalling-NaN bit pattern
+        return mi.UInt32(bits)
+
+    return LightVertices(mi.Point3f(f(), f(), f()), mi.Normal3f(f(), f(), f()),
+                         mi.Normal3f(f(), f(), f()), mi.Vector3f(f(), f(), f()),
+                         mi.Point2f(f(), f()), mi.Vector3f(f(), f(), f()), u(), u(), u(), f(), f(),
+                         mi.Spectrum(f()) * mi.Spectrum(1.0), f())
+
+
+def fields(v: LightVertices) -> dict:
+    """Every field as raw 32-bit words (numpy), for exact comparisons."""
+    out = {}
+    for name, tp in LightVertices.DRJIT_STRUCT.items():
+        a = np.atleast_2d(np.asarray(getattr(v, name)))
+        out[name] = a.view(np.uint32) if a.dtype == np.float32 else a.astype(np.uint32)
+    return out
+
+
+def test_pack_unpack_round_trip_is_bit_exact():
+    v = random_vertices(1000, np.random.default_rng(1))
+    packets = pack(v)
+    assert len(packets) * 16 == bytes_per_vertex() == 112  # 26 (RGB) or 27 words, padded to 28
+    back, ref = fields(unpack(packets)), fields(v)
+    for name in ref:
+        assert np.array_equal(back[name], ref[name]), name
+
+
+def test_append_finish_gather_in_path_order():
+    """Appends of several iterations (path lengths), in any slot order: after ``finish`` the
+    i-th vertex is the i-th in (light path, path length) order, whatever the slots were."""
+    rng = np.random.default_rng(2)
+    n_paths, lengths = 300, 4
+    cache = VertexCache(2048)
+    expected = []
+    for length in range(1, lengths + 1):
+        v = random_vertices(n_paths, rng)
+        v.path_length = dr.full(mi.UInt32, length, n_paths)
+        keep = rng.random(n_paths) < 0.7  # some paths end early or store nothing
+        lanes = dr.arange(mi.UInt32, n_paths)
+        cache.append(v, mi.Bool(keep), lanes)
+        for lane in np.flatnonzero(keep):
+            expected.append((lane, length, float(np.asarray(v.p.x)[lane])))
+    size = cache.finish()
+    expected.sort()
+    assert size == len(expected)
+    got = cache.vertices.gather(dr.arange(mi.UInt32, size))
+    assert np.array_equal(np.asarray(got.path_length), [e[1] for e in expected])
+    assert np.array_equal(np.asarray(got.p.x), np.float32([e[2] for e in expected]))
+
+
+def test_overflow_is_counted_not_written():
+    cache = VertexCache(16)
+    v = random_vertices(100, np.random.default_rng(3))
+    cache.append(v, dr.full(mi.Bool, True, 100), dr.arange(mi.UInt32, 100))
+    assert cache.finish() == 100  # > capacity: the caller traces again with a larger cache
+    assert dr.width(cache.vertices.data) == 16 * bytes_per_vertex() // 4
