@@ -281,8 +281,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         table = EmitterTable(scene)
         self._ray_floor = offset_floor(scene)
         if mi.is_spectral:
-            # Traced: Dr.Jit 1.5's replays of these kernels in spectral variants gave one of two
-            # images, 1 ulp apart, from run to run (measured), which breaks bit-identical seeds.
+            # Traced: Dr.Jit 1.5's replays of the eye kernel in spectral variants gave one of two
+            # images (NEE, connections), 1 ulp apart, from run to run (measured), which breaks
+            # bit-identical seeds.
             self._frozen_for = None
         elif (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
