@@ -167,8 +167,8 @@ def work_counts(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[s
     out = {k: float(v[0]) for k, v in counts.items()}
     out["cache"] = float(stats["cache_vertices"])
     out["light_paths"] = float(stats["light_paths_per_pass"])
-    out["eye_vertices"] = out["eye"] + n_pixels  # rays of the eye subpaths: camera + continuations
-    path_rays = n_pixels + 2.0 * out["eye"] + n_pixels  # camera, continuations, NEE (approx.)
+    out["eye_vertices"] = out["eye"] + n_pixels  # hits of camera rays and continuations
+    path_rays = n_pixels + out["eye"] + out["eye_vertices"]  # camera, continuations, NEE
     lvc_rays = path_rays + out["light_paths"] + out["light"] + out["cache"] + out["connections"]
     out["connections_per_eye_vertex"] = out["connections"] / max(out["eye_vertices"], 1.0)
     out["ray_ratio"] = lvc_rays / path_rays

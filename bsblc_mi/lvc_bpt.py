@@ -97,6 +97,10 @@ def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction
     return bsdf.pdf(ctx, si_rev, si.wi, active)
 
 
+#: The kernels that run under ``dr.freeze`` (``LVCBPTIntegrator.render``).
+KERNELS = ("light_subpaths", "eye_subpaths")
+
+
 def _frozen_method(owner, name: str):
     """``owner.<name>`` under ``dr.freeze``, with ``owner._kernel_state`` as its state.
 
@@ -230,8 +234,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._cache_guess = _CACHE_GUESS_PER_PATH
         self.technique = None  # the BSLC technique of the current render (bslc_bpt.py)
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
-        self._frozen_light = None  # light_subpaths under dr.freeze (render) ...
-        self._frozen_eye = None  # ... eye_subpaths ...
+        self._frozen = {}  # kernel name -> its dr.freeze form (render) ...
         self._frozen_for = None  # ... for this (scene id, sensor, emitter table)
 
     # --- description -------------------------------------------------------------------------
@@ -295,8 +298,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # is known by its id, not held: a scene holds its own integrator, and the cycle
             # through C++ would never be collected; the sensor, held, keeps a new scene at the
             # old one's address from matching.
-            self._frozen_light = _frozen_method(self, "light_subpaths")
-            self._frozen_eye = _frozen_method(self, "eye_subpaths")
+            self._frozen = {name: _frozen_method(self, name) for name in KERNELS}
             self._frozen_for = (id(scene), sensor, table)
         else:
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
@@ -384,8 +386,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     def light_path_count(self, n_pixels: int) -> int:
         """Light subpaths of a pass: ``light_paths`` per pixel, fewer where the cache they are
         expected to fill (the last pass's vertices per path, with the sort's key and
-        temporaries) would exceed ``memory_budget_mb``. Fewer light paths only change the techniques' counts, which
-        the MIS weights and the light-tracing scale take into account."""
+        temporaries) would exceed ``memory_budget_mb``. Fewer light paths only change the
+        techniques' counts, which the MIS weights and the light-tracing scale take into account."""
         wanted = n_pixels * self.light_paths
         # The cache is allocated 25% above the guess; per slot its record, the sort key and
         # order, and the sort's temporaries (about 16 bytes).
@@ -401,6 +403,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """The pass's wavelengths and their sensor weight, the same for every lane."""
         it = dr.zeros(mi.SurfaceInteraction3f, 1)
         return sensor.sample_wavelengths(it, mi.Float(wav_sample))
+
+    def _kernel(self, name: str, table):
+        """The kernel ``name`` (of ``KERNELS``): its frozen form where ``render`` made one for
+        this emitter table (the scene's), else the traced method."""
+        if self._frozen_for is not None and table is self._frozen_for[2]:
+            return self._frozen[name]
+        return getattr(self, name)
 
     def _recording_key(self) -> tuple:
         """The Python values the kernels read from ``self`` (ray offset floor, parameters,
@@ -425,8 +434,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                           wavelengths, time) -> VertexCache:
         """Traces the light subpaths into a cache of ``capacity`` slots [ALGORITHM.md 1 step 1,
         2] (frozen where ``render`` made a frozen kernel for this scene's table, see there)."""
-        frozen = self._frozen_light if self._frozen_for and table is self._frozen_for[2] else None
-        buffers = (frozen or self.light_subpaths)(
+        buffers = self._kernel("light_subpaths", table)(
             scene, table, int(capacity), int(n_light),
             dr.opaque(mi.UInt32, pass_seed ^ 0x6C69676B),  # a stream apart from the eye pass
             wavelengths, float(time), self._recording_key())
@@ -653,13 +661,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         film = sensor.film()
         width, height = film.crop_size()
         inputs = EyePassInputs(
-            seed=dr.opaque(mi.UInt32, pass_seed), wav_sample=mi.Float(wav_sample),
+            seed=dr.opaque(mi.UInt32, pass_seed), wav_sample=wav_sample,
             cache_size=dr.opaque(mi.UInt32, size),
             mean_connections=dr.opaque(mi.Float, size / n_light),  # E[n_c] = |C| / N
             light_per_eye=self._lp)
         view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
-        frozen = self._frozen_eye if self._frozen_for and table is self._frozen_for[2] else None
-        pos, wavelengths, L_hit, L_nee, L_conn, records = (frozen or self.eye_subpaths)(
+        pos, wavelengths, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths", table)(
             scene, sensor, table, cache.vertices, inputs, view, float(time),
             self._recording_key())
         if dr.width(L_hit) != width * height:  # a replay with a wrong launch size (dr.freeze)

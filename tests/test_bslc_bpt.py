@@ -222,7 +222,7 @@ def test_frozen_eye_kernel_matches_traced(glossy):
     scene = glossy(0.01)
     integ = mi.load_dict({"type": "bslc_bpt"})
     a = np.asarray(mi.render(scene, integrator=integ, seed=4, spp=4))
-    assert integ._frozen_eye.frozen.n_recordings >= 1
+    assert integ._frozen["eye_subpaths"].frozen.n_recordings >= 1
     with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
         b = np.asarray(mi.render(scene, integrator=mi.load_dict({"type": "bslc_bpt"}), seed=4,
                                  spp=4))

@@ -228,11 +228,11 @@ def test_frozen_kernels_match_traced_kernels():
     with_freezing, traced, integ = render_frozen_and_traced(scenes, spp=6)
     for a, b in zip(with_freezing, traced):
         assert a.shape == b.shape and np.array_equal(a, b), float(np.abs(a - b).max())
-    for kernel in (integ._frozen_light, integ._frozen_eye):
+    for kernel in integ._frozen.values():
         assert 1 <= kernel.frozen.n_recordings <= 2  # the last scene's; 2: the first pass's layout
     for _ in range(5):  # more passes of the same scene: replayed
         mi.render(scenes[-1], integrator=integ, spp=2, seed=9)
-    assert integ._frozen_eye.frozen.n_recordings <= 2
+    assert integ._frozen["eye_subpaths"].frozen.n_recordings <= 2
     # A parameter the kernels read from the integrator is part of the recording's key.
     integ.max_depth = 2
     a = np.asarray(mi.render(scenes[-1], integrator=integ, spp=2, seed=9))
