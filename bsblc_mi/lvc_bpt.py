@@ -11,7 +11,11 @@ One pass, each stage one vectorized kernel:
 3. eye pass: one eye subpath per pixel; at each non-delta vertex emitter hits (``s = 0``),
    next-event estimation (``s = 1``) and ``n_c`` connections to vertices drawn uniformly from the
    whole cache, ``E[n_c] = |C| / N`` by stochastic rounding, so the connection technique keeps the
-   standard BPT weight (ALGORITHM.md 1).
+   standard BPT weight (ALGORITHM.md 1). With a finite ``max_depth`` the draws are restricted to
+   the cached vertices ``C_d`` whose path still fits the depth limit from eye depth ``d``, with
+   ``E[n_c] = |C_d| / N``: the same estimator (every vertex of ``C_d`` is still connected
+   ``1 / N`` times in expectation, the others contribute 0), without the connections that could
+   only be discarded (``connectable_counts``).
 
 ``spp`` passes are rendered; the eye block averages them by its weights, the splat block is
 divided by the number of passes. The light and eye kernels take every per-pass value as an
@@ -148,12 +152,15 @@ class EyePassInputs:
     its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
     recording's key and record it again every pass."""
 
-    DRJIT_STRUCT = {"seed": mi.UInt32, "wav_sample": mi.Float, "cache_size": mi.UInt32,
+    DRJIT_STRUCT = {"seed": mi.UInt32, "wav_sample": mi.Float, "connectable": mi.UInt32,
                     "mean_connections": mi.Float, "light_per_eye": mi.Float}
 
-    def __init__(self, seed=None, wav_sample=None, cache_size=None, mean_connections=None,
+    def __init__(self, seed=None, wav_sample=None, connectable=None, mean_connections=None,
                  light_per_eye=None):
-        self.seed, self.wav_sample, self.cache_size = seed, wav_sample, cache_size
+        """``connectable[i]``: cached vertices whose light subpath has at most ``i + 1`` segments
+        (of ``LVCBPTIntegrator.connectable_counts``); ``mean_connections[i]``: the same over the
+        number of light subpaths, ``E[n_c]``."""
+        self.seed, self.wav_sample, self.connectable = seed, wav_sample, connectable
         self.mean_connections, self.light_per_eye = mean_connections, light_per_eye
 
 
@@ -270,6 +277,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     def _depth_limit(self) -> int:
         # Segments; "unlimited" still needs a loop bound for the kernels' iteration hint.
         return self.max_depth if self.max_depth > 0 else 2**30
+
+    @property
+    def _length_classes(self) -> int:
+        """Classes of cached vertices by light path length that the eye pass tells apart: one per
+        length ``1 .. max_depth - 1`` (an eye vertex at depth ``d`` connects to lengths up to
+        ``max_depth - 1 - d``), one for unlimited depth."""
+        return max(self.max_depth - 1, 1) if self.max_depth > 0 else 1
 
     # --- render ------------------------------------------------------------------------------
     def render(self, scene: mi.Scene, sensor=0, seed: int = 0, spp: int = 0, develop: bool = True,
@@ -445,7 +459,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """The light subpath kernel: every input is an argument (``dr.freeze``; ``capacity``,
         ``n_light`` and ``key``, see ``_recording_key``, are keys of the recording). Returns the
         cache's ``buffers()``."""
-        cache = VertexCache(capacity)
+        # Order keys (length class, light path): the cache is read in that order, so that the
+        # vertices a depth limit allows are a prefix of it (connectable_counts).
+        classes = self._length_classes
+        key_type = mi.UInt64 if classes * n_light >= 2**32 else mi.UInt32
+        cache = VertexCache(capacity, key_type=key_type)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, n_light)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
@@ -513,8 +531,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             bsdf = si.bsdf(ray)
             flags = bsdf.flags()
             storable = active & mi.has_flag(flags, mi.BSDFFlags.Smooth) & (depth <= max_light_len)
+            order_key = key_type(dr.minimum(depth, classes) - 1) * n_light + key_type(lane)
             cache.append(LightVertices.from_interaction(si, beta, depth, dVCM, dVC, si.t),
-                         storable, lane)
+                         storable, order_key)
 
             # --- continue: sample the BSDF in importance mode
             active &= depth < max_light_len
@@ -660,10 +679,15 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         put into the eye blocks (and the BSLC roulette of bslc_bpt)."""
         film = sensor.film()
         width, height = film.crop_size()
+        # At most the first `size` vertices (all of them; fewer where a caller says so).
+        # (Opaque: a literal size would compile a new kernel every pass.)
+        connectable = dr.minimum(self.connectable_counts(cache, n_light),
+                                 dr.opaque(mi.UInt32, size))
+        dr.eval(connectable)
         inputs = EyePassInputs(
             seed=dr.opaque(mi.UInt32, pass_seed), wav_sample=wav_sample,
-            cache_size=dr.opaque(mi.UInt32, size),
-            mean_connections=dr.opaque(mi.Float, size / n_light),  # E[n_c] = |C| / N
+            connectable=connectable,
+            mean_connections=mi.Float(mi.Float64(connectable) / n_light),  # E[n_c] = |C_d| / N
             light_per_eye=self._lp)
         view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
         pos, wavelengths, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths", table)(
@@ -692,6 +716,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),
                                       stats)
 
+    def connectable_counts(self, cache: VertexCache, n_light: int) -> mi.UInt32:
+        """``counts[i]``: the cached vertices whose light subpath has at most ``i + 1`` segments
+        (all of them for unlimited depth), the first ``counts[i]`` in the cache's order (its keys
+        are (length class, light path)). An eye vertex at depth ``d`` draws its connections among
+        the first ``counts[max_depth - 2 - d]``: the others would exceed ``max_depth``."""
+        classes = self._length_classes
+        key_type = mi.UInt64 if classes * n_light >= 2**32 else mi.UInt32
+        bounds = (dr.arange(key_type, classes) + 1) * n_light
+        return cache.count_below(bounds)
+
     @dr.syntax
     def eye_subpaths(self, scene, sensor, table, vertices, inputs, view, time, key):
         """The eye subpath kernel: every input is an argument (``dr.freeze``), or an array of
@@ -718,8 +752,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         ray, ray_weight = sensor.sample_ray(
             time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), sampler.next_2d())
         wavelengths = ray.wavelengths
-        cache_size = inputs.cache_size
-        mean_connections = inputs.mean_connections
+        last_class = self._length_classes - 1
         pick_seed = inputs.seed ^ 0x70696B73  # cache picks (cache_pick)
         # Loop state
         beta = mi.Spectrum(ray_weight)           # eye subpath throughput
@@ -821,13 +854,18 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                         * (dVCM + dVC * self.h(pdf_rev)))
             L_nee[nee] += beta * f * em_weight * self.weight("nee", w_light, w_camera)
 
-            # --- s >= 2: connections to n_c uniformly drawn cache vertices [ALGORITHM.md 1]
+            # --- s >= 2: connections to n_c uniformly drawn cache vertices [ALGORITHM.md 1],
+            # among those whose path fits the depth limit (module note, connectable_counts)
+            fits = non_delta & (depth + 2 <= depth_limit)
+            length_class = dr.minimum(dr.select(fits, depth_limit - 2 - depth, 0), last_class)
+            n_fit = dr.gather(mi.UInt32, inputs.connectable, length_class, fits)
+            mean_connections = dr.gather(mi.Float, inputs.mean_connections, length_class, fits)
             n_c = mi.UInt32(dr.floor(mean_connections + sampler.next_1d(non_delta)))
-            n_c = dr.select(non_delta & (cache_size > 0), n_c, 0)
+            n_c = dr.select(fits & (n_fit > 0), n_c, 0)
             k = mi.UInt32(0)
             while dr.hint(k < n_c, label="lvc_bpt cache connections"):
                 conn = k < n_c
-                y = vertices.gather(self.cache_pick(pick_seed, idx, depth, k, cache_size), conn)
+                y = vertices.gather(self.cache_pick(pick_seed, idx, depth, k, n_fit), conn)
                 L_conn[conn] += self.connect(scene, si, bsdf, beta, dVCM, dVC, depth, y,
                                              wavelengths, ctx, ctx_light, conn, lobe_here, at_z)
                 k += 1
@@ -848,11 +886,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     @staticmethod
     def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,
-                   cache_size: mi.UInt32) -> mi.UInt32:
-        """Uniformly drawn cache vertex of connection ``k`` at eye depth ``depth`` of ``lane``
-        [ALGORITHM.md 1]: ``floor(hash |C| / 2^32)`` (``mul_hi``), uniform to 2^-32 at any cache
-        size, where a float32 ``u |C|`` would skip indices above 2^24 (a 16 M-vertex cache)."""
-        return dr.mul_hi(_rng.hash4(seed, lane, depth, k), cache_size)
+                   count: mi.UInt32) -> mi.UInt32:
+        """Cache vertex of connection ``k`` at eye depth ``depth`` of ``lane``, drawn uniformly
+        among the first ``count`` [ALGORITHM.md 1]: ``floor(hash count / 2^32)`` (``mul_hi``),
+        uniform to 2^-32 at any count, where a float32 ``u count`` would skip indices above
+        2^24 (a 16 M-vertex cache)."""
+        return dr.mul_hi(_rng.hash4(seed, lane, depth, k), count)
 
     def roulette_connections(self, scene, cache, size, eye_records, eye_alpha, eye_ok, pos,
                              wavelengths, time, pass_seed, block, stats) -> None:

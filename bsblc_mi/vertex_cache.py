@@ -114,8 +114,8 @@ def bytes_per_vertex() -> int:
 
 
 class PackedVertices:
-    """The cache's vertices, packed (see ``VertexCache``), in light-path order: a Dr.Jit PyTree,
-    so that frozen kernels (``dr.freeze``) take it as an input.
+    """The cache's vertices, packed (see ``VertexCache``), in key order (``VertexCache.finish``):
+    a Dr.Jit PyTree, so that frozen kernels (``dr.freeze``) take it as an input.
 
     Args:
         data: the packed records, seven 4-word packets per slot.
@@ -141,7 +141,7 @@ class PackedVertices:
 
 class VertexCache:
     """A fixed-capacity cache filled with ``dr.scatter_inc`` (compact slots, any order), read in
-    light-path order (``finish``) so that it does not depend on thread scheduling.
+    the order of a per-vertex key (``finish``) so that it does not depend on thread scheduling.
 
     Each vertex is stored packed, its 26 (RGB) or 27 (spectral) words padded to 28, as seven
     4-word packets in one flat array (array of structures): a uniformly drawn vertex is then
@@ -151,34 +151,36 @@ class VertexCache:
 
     Args:
         capacity: number of vertex slots.
+        buffers: the arrays of ``buffers()`` (a cache filled by a frozen kernel, which
+            allocates them itself: writing into input arrays would copy them on every call).
+        key_type: type of the order keys (``mi.UInt32``, or ``mi.UInt64`` for keys past 2^32).
     """
 
-    def __init__(self, capacity: int, buffers: tuple = None):
-        """``buffers``: the arrays of ``buffers()`` (a cache filled by a frozen kernel, which
-        allocates them itself: writing into input arrays would copy them on every call)."""
+    def __init__(self, capacity: int, buffers: tuple = None, key_type=None):
         self.capacity = int(capacity)
         self._packets = _words() // 4
         if buffers is None:
             # Uninitialised: only appended slots are read, so zeroing would be wasted.
             buffers = (dr.empty(mi.Float, self.capacity * _words()),
-                       dr.empty(mi.UInt32, self.capacity),  # sort keys (append)
-                       mi.UInt32(0))                          # one-element atomic counter
+                       dr.empty(key_type or mi.UInt32, self.capacity),  # order keys (append)
+                       mi.UInt32(0))                                    # one-element atomic counter
             dr.make_opaque(*buffers)
-        data, self.paths, self.counter = buffers
+        data, self.keys, self.counter = buffers
         # The order has one entry for an empty cache, whose reads are all masked.
         self.vertices = PackedVertices(data, dr.zeros(mi.UInt32, 1))
         # Opaque: the capacity changes from pass to pass and must not recompile the light pass.
         self._capacity = dr.opaque(mi.UInt32, self.capacity)
+        self._sorted_keys = None
 
     def buffers(self) -> tuple:
-        """The arrays ``append`` writes: records, sort keys, counter."""
-        return self.vertices.data, self.paths, self.counter
+        """The arrays ``append`` writes: records, order keys, counter."""
+        return self.vertices.data, self.keys, self.counter
 
-    def append(self, v: LightVertices, active: mi.Bool, path: mi.UInt32) -> None:
+    def append(self, v: LightVertices, active: mi.Bool, key) -> None:
         """Appends the active lanes' vertices; lanes past the capacity are counted, not written.
 
-        ``path`` (the light path's lane) is the sort key; one lane appends its vertices in
-        path-length order, which the stable sort keeps."""
+        ``key`` orders the vertices after ``finish``; vertices of equal keys stay in the order in
+        which one lane appends them (the sort is stable)."""
         slot = dr.scatter_inc(self.counter, mi.UInt32(0), active)
         if not dr.flag(dr.JitFlag.SymbolicScope):
             # Outside a loop (the light kernel's), the scatters below may run as separate
@@ -187,21 +189,38 @@ class VertexCache:
         ok = active & (slot < self._capacity)
         for q, packet in enumerate(pack(v)):
             dr.scatter(self.vertices.data, packet, slot * self._packets + q, ok)
-        dr.scatter(self.paths, path, slot, ok)
+        dr.scatter(self.keys, key, slot, ok)
 
     def finish(self) -> int:
-        """Evaluates the cache, puts it in (path, path length) order, and returns the number of
-        vertices that were appended (which may exceed the capacity: the caller then retraces with
-        a larger cache).
+        """Evaluates the cache, puts it in key order, and returns the number of vertices that
+        were appended (which may exceed the capacity: the caller then retraces with a larger
+        cache).
 
-        The order is a stable sort of the used slots by light path alone (32-bit keys over the
-        used slots take half the time of (path, length) keys over the whole capacity), kept as
-        an index: moving the records costs more than one more gather per read."""
-        dr.eval(self.vertices.data, self.paths, self.counter)
+        The order is a stable sort of the used slots by key, kept as an index: moving the
+        records costs more than one more gather per read."""
+        dr.eval(self.vertices.data, self.keys, self.counter)
         size = int(self.counter[0])
         if 0 < size <= self.capacity:
-            self.vertices.order = dr.argsort(
-                dr.gather(mi.UInt32, self.paths, dr.arange(mi.UInt32, size)))
-            dr.eval(self.vertices.order)
-        self.paths = None
+            keys = dr.gather(type(self.keys), self.keys, dr.arange(mi.UInt32, size))
+            self.vertices.order = dr.argsort(keys)
+            self._sorted_keys = dr.gather(type(keys), keys, self.vertices.order)
+            dr.eval(self.vertices.order, self._sorted_keys)
+        self.keys = None
+        self.size = size
         return size
+
+    def count_below(self, bounds) -> mi.UInt32:
+        """For each bound (an array of the key type), the number of cached vertices whose key is
+        smaller: the vertices ``[0, count)`` after ``finish`` (a binary search in the sorted
+        keys, one lane per bound; the size is an opaque value, so that a new size does not
+        compile a new kernel)."""
+        keys, size = self._sorted_keys, self.size
+        if keys is None or size > self.capacity:
+            return dr.zeros(mi.UInt32, dr.width(bounds))
+        lo = dr.zeros(mi.UInt32, dr.width(bounds))
+        hi = dr.full(mi.UInt32, 0, dr.width(bounds)) + dr.opaque(mi.UInt32, size)
+        for _ in range(self.capacity.bit_length() + 1):  # enough halvings of [0, size]
+            mid = (lo + hi) >> 1
+            below = (mid < hi) & (dr.gather(type(keys), keys, mid, mid < hi) < bounds)
+            lo, hi = dr.select(below, mid + 1, lo), dr.select(below, hi, mid)
+        return lo

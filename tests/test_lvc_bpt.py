@@ -263,6 +263,45 @@ def test_cache_picks_are_uniform(size):
         assert np.all(np.abs(residues - 0.25) < 0.01), residues
 
 
+@pytest.mark.parametrize("max_depth", [4, 7, -1])
+def test_connections_draw_only_vertices_within_the_depth_limit(max_depth):
+    """With a finite max_depth an eye vertex at depth d draws among the cached vertices whose
+    light path has at most max_depth - 1 - d segments (a prefix of the cache, counted by
+    ``connectable_counts``), so no connection is drawn only to be discarded; the counts match
+    the cache's path lengths. (The images' agreement with Mitsuba's integrators at a finite
+    max_depth is checked by the convergence tests above.)"""
+    scene = example("point_light")
+    integ = load_integrator("lvc_bpt", max_depth=max_depth)
+    limit = integ._depth_limit
+    tested, too_long = dr.zeros(mi.UInt32, 1), dr.zeros(mi.UInt32, 1)
+    seen = {}
+    connect, counts_of = integ.connect, integ.connectable_counts
+
+    def counted_connect(*a, **kw):  # connect(scene, z, bsdf, beta, dVCM, dVC, depth, y, ...)
+        active, depth, y = a[11], a[6], a[7]
+        dr.scatter_reduce(dr.ReduceOp.Add, tested, mi.UInt32(1), mi.UInt32(0), active)
+        dr.scatter_reduce(dr.ReduceOp.Add, too_long, mi.UInt32(1), mi.UInt32(0),
+                          active & (depth + 1 + y.path_length > limit))
+        return connect(*a, **kw)
+
+    def recorded_counts(cache, n_light):
+        seen["lengths"] = np.asarray(cache.vertices.gather(dr.arange(mi.UInt32, cache.size))
+                                     .path_length)
+        seen["counts"] = np.asarray(counts_of(cache, n_light))
+        return counts_of(cache, n_light)
+
+    integ.connect, integ.connectable_counts = counted_connect, recorded_counts
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):  # a replay skips the wrapper
+        dr.eval(mi.render(scene, integrator=integ, spp=1, seed=2))
+    assert int(tested[0]) > 0 and int(too_long[0]) == 0
+    lengths = seen["lengths"]
+    assert np.all(np.diff(lengths) >= 0) or max_depth == -1  # length classes in cache order
+    classes = integ._length_classes
+    expected = ([np.sum(lengths <= i + 1) for i in range(classes)] if max_depth > 0
+                else [len(lengths)])
+    assert np.array_equal(seen["counts"], expected)
+
+
 @pytest.mark.parametrize("key,value", [
     ("max_depth", 0), ("max_depth", -2), ("max_depth", 2.5), ("max_depth", "five"),
     ("rr_depth", 0), ("light_paths", 0), ("light_paths", -1), ("mis", "maximum"),

@@ -41,9 +41,10 @@ def test_pack_unpack_round_trip_is_bit_exact():
         assert np.array_equal(back[name], ref[name]), name
 
 
-def test_append_finish_gather_in_path_order():
+def test_append_finish_gather_in_key_order():
     """Appends of several iterations (path lengths), in any slot order: after ``finish`` the
-    i-th vertex is the i-th in (light path, path length) order, whatever the slots were."""
+    i-th vertex is the i-th in key order, here (path length, light path) as the light pass
+    uses, whatever the slots were; ``count_below`` gives the length of each key prefix."""
     rng = np.random.default_rng(2)
     n_paths, lengths = 300, 4
     cache = VertexCache(2048)
@@ -53,15 +54,32 @@ def test_append_finish_gather_in_path_order():
         v.path_length = dr.full(mi.UInt32, length, n_paths)
         keep = rng.random(n_paths) < 0.7  # some paths end early or store nothing
         lanes = dr.arange(mi.UInt32, n_paths)
-        cache.append(v, mi.Bool(keep), lanes)
+        cache.append(v, mi.Bool(keep), (length - 1) * n_paths + lanes)
         for lane in np.flatnonzero(keep):
-            expected.append((lane, length, float(np.asarray(v.p.x)[lane])))
+            expected.append((length, lane, float(np.asarray(v.p.x)[lane])))
     size = cache.finish()
     expected.sort()
     assert size == len(expected)
     got = cache.vertices.gather(dr.arange(mi.UInt32, size))
-    assert np.array_equal(np.asarray(got.path_length), [e[1] for e in expected])
+    assert np.array_equal(np.asarray(got.path_length), [e[0] for e in expected])
     assert np.array_equal(np.asarray(got.p.x), np.float32([e[2] for e in expected]))
+    bounds = np.array([0, n_paths, 2 * n_paths + 7, 4 * n_paths, 2**32 - 1], dtype=np.uint32)
+    keys = np.array([(e[0] - 1) * n_paths + e[1] for e in expected])
+    counts = np.asarray(cache.count_below(mi.UInt32(bounds)))
+    assert np.array_equal(counts, [(keys < b).sum() for b in bounds])
+
+
+def test_64_bit_keys():
+    """Keys past 2^32 (many light paths times many length classes) sort as 64-bit keys."""
+    cache = VertexCache(64, key_type=mi.UInt64)
+    v = random_vertices(40, np.random.default_rng(4))
+    keys = np.random.default_rng(5).integers(0, 2**40, 40, dtype=np.uint64)
+    cache.append(v, dr.full(mi.Bool, True, 40), mi.UInt64(keys))
+    assert cache.finish() == 40
+    got = cache.vertices.gather(dr.arange(mi.UInt32, 40))
+    assert np.array_equal(np.asarray(got.p.x), np.asarray(v.p.x)[np.argsort(keys, kind="stable")])
+    bound = np.uint64(np.sort(keys)[17])
+    assert int(cache.count_below(mi.UInt64([bound]))[0]) == 17
 
 
 def test_overflow_is_counted_not_written():
