@@ -55,6 +55,7 @@ class LightBVH:
         leaf_size: slots per leaf.
         num_nodes: ``2^(D+1) - 1``.
         n: number of cache vertices.
+        nodes: the nodes packed for the traversal (:func:`pack_nodes`; made there if None).
     """
     box_min: mi.Point3f
     box_max: mi.Point3f
@@ -65,6 +66,7 @@ class LightBVH:
     leaf_size: int = 4
     num_nodes: int = 1
     n: int = 0
+    nodes: mi.Float = None
 
     @property
     def first_leaf(self) -> int:
@@ -133,45 +135,74 @@ def build_light_bvh(positions: mi.Point3f, c: mi.Float, leaf_size: int = 4) -> L
     width = 1 << depth
     num_nodes = 2 * width - 1
 
-    # Leaf level: fold the leaf_size slots of each leaf with masked gathers (no atomics).
+    # Leaf level: fold the leaf_size slots of each leaf with masked gathers (no atomics). The
+    # size is opaque: a literal would compile new kernels for every cache size.
+    n_op = dr.opaque(mi.UInt32, n)
     j = dr.arange(mi.UInt32, width)
     lo = dr.full(mi.Point3f, dr.inf, width)
     hi = dr.full(mi.Point3f, -dr.inf, width)
     cm = dr.zeros(mi.Float, width)
     for k in range(leaf_size):
         slot = j * leaf_size + k
-        valid = slot < n
+        valid = slot < n_op
         p = dr.gather(mi.Point3f, ps, slot, valid)
         lo = dr.select(valid, dr.minimum(lo, p), lo)
         hi = dr.select(valid, dr.maximum(hi, p), hi)
         cm = dr.select(valid, dr.maximum(cm, dr.gather(mi.Float, cs, slot, valid)), cm)
     start = j * leaf_size
-    cnt = dr.select(start < n, dr.minimum(n - dr.minimum(start, n), leaf_size), 0)
-    cnt = mi.UInt32(cnt)
+    cnt = mi.UInt32(dr.select(start < n_op, dr.minimum(n_op - dr.minimum(start, n_op), leaf_size),
+                              0))
 
-    box_min = dr.full(mi.Point3f, dr.inf, num_nodes)
-    box_max = dr.full(mi.Point3f, -dr.inf, num_nodes)
-    count = dr.zeros(mi.UInt32, num_nodes)
-    cmax = dr.zeros(mi.Float, num_nodes)
+    # Refit bottom-up, one kernel per level: level d has 2^d nodes, at heap index 2^d - 1 on, so
+    # the heap is the levels concatenated from the root down.
+    levels = [None] * (depth + 1)
+    levels[depth] = (lo, hi, cm, cnt)
+    dr.eval(levels[depth])
+    for d in range(depth - 1, -1, -1):
+        lo, hi, cm, cnt = levels[d + 1]
+        i = dr.arange(mi.UInt32, 1 << d)
+        left, right = 2 * i, 2 * i + 1
+        levels[d] = (
+            dr.minimum(dr.gather(mi.Point3f, lo, left), dr.gather(mi.Point3f, lo, right)),
+            dr.maximum(dr.gather(mi.Point3f, hi, left), dr.gather(mi.Point3f, hi, right)),
+            dr.maximum(dr.gather(mi.Float, cm, left), dr.gather(mi.Float, cm, right)),
+            dr.gather(mi.UInt32, cnt, left) + dr.gather(mi.UInt32, cnt, right))
+        dr.eval(levels[d])
 
-    # Refit bottom-up: level d has 2^d nodes starting at heap index 2^d - 1.
-    for d in range(depth, -1, -1):
-        if d < depth:
-            i = dr.arange(mi.UInt32, 1 << d)
-            left, right = 2 * i, 2 * i + 1
-            lo = dr.minimum(dr.gather(mi.Point3f, lo, left), dr.gather(mi.Point3f, lo, right))
-            hi = dr.maximum(dr.gather(mi.Point3f, hi, left), dr.gather(mi.Point3f, hi, right))
-            cm = dr.maximum(dr.gather(mi.Float, cm, left), dr.gather(mi.Float, cm, right))
-            cnt = dr.gather(mi.UInt32, cnt, left) + dr.gather(mi.UInt32, cnt, right)
-        dst = dr.arange(mi.UInt32, 1 << d) + ((1 << d) - 1)
-        dr.scatter(box_min, lo, dst)
-        dr.scatter(box_max, hi, dst)
-        dr.scatter(count, cnt, dst)
-        dr.scatter(cmax, cm, dst)
-        dr.eval(lo, hi, cm, cnt)
+    def heap(field: int):
+        parts = [level[field] for level in levels]
+        if dr.depth_v(parts[0]) == 1:
+            return dr.concat(parts)
+        return type(parts[0])(*(dr.concat([q[a] for q in parts]) for a in range(3)))
+
+    box_min, box_max, cmax, count = heap(0), heap(1), heap(2), heap(3)
     dr.eval(box_min, box_max, count, cmax, order)
-    return LightBVH(box_min=box_min, box_max=box_max, count=count, cmax=cmax, order=order,
-                    depth=depth, leaf_size=leaf_size, num_nodes=num_nodes, n=n)
+    bvh = LightBVH(box_min=box_min, box_max=box_max, count=count, cmax=cmax, order=order,
+                   depth=depth, leaf_size=leaf_size, num_nodes=num_nodes, n=n)
+    bvh.nodes = pack_nodes(bvh)
+    return bvh
+
+
+def _packets(values: list, n: int, first: int = 0) -> mi.Float:
+    """Flat array of ``first + n`` records of ``len(values) / 4`` 4-word packets, record
+    ``first + i`` holding the ``i``-th entries of ``values`` (Float arrays of width ``n``)."""
+    per = len(values) // 4
+    out = dr.zeros(mi.Float, (first + n) * per * 4)
+    i = dr.arange(mi.UInt32, n) + first
+    for q in range(per):
+        dr.scatter(out, mi.Vector4f(*values[4 * q:4 * q + 4]), i * per + q)
+    dr.eval(out)
+    return out
+
+
+def pack_nodes(bvh: LightBVH) -> mi.Float:
+    """The nodes as two 4-word packets each, ``(box_min, cmax)`` and ``(box_max, count)`` (the
+    count's bits), node ``k`` at packets ``2k + 2`` and ``2k + 3``: one record of padding puts
+    the two children ``2k + 1``, ``2k + 2`` of a node in one 64-byte line. The traversal reads a
+    node with two packet gathers where separate arrays need eight gathers."""
+    return _packets([bvh.box_min.x, bvh.box_min.y, bvh.box_min.z, bvh.cmax,
+                     bvh.box_max.x, bvh.box_max.y, bvh.box_max.z,
+                     dr.reinterpret_array(mi.Float, bvh.count)], bvh.num_nodes, first=1)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -248,16 +279,20 @@ def _split(seed, eye_id, key, n0, n1, xi_min, b, draw):
             (dr.select(right_new, xi_other, xi_min), dr.select(right_new, b_other, b)))
 
 
-def _traverse(bvh: LightBVH, lobes: EyeLobe, ps: mi.Point3f, cs: mi.Float, seed, eye_offset,
+def _traverse(bvh: LightBVH, lobes: EyeLobe, slots: mi.Float, seed, eye_offset,
               culling: bool, kind: str, sink):
     """Run the traversal loop; ``sink.emit(lane, [(light, xi, accept)], state)`` stores the
     candidates of one leaf.
 
-    One iteration pops a tree node that passed its box test. A leaf runs the whole virtual
+    One iteration visits a tree node that passed its box test. A leaf runs the whole virtual
     recursion over its (at most ``leaf_size``) slots in registers, unrolled at trace time over
     the static shape of a full leaf with dynamic sizes; an internal node computes its
-    children's numbers, box-tests them and pushes the survivors (right first, so the left one
-    is visited first). Node keys and numbers are those of CULLING_SPEC 3.
+    children's numbers and box-tests them. The next node to visit stays in registers: the left
+    child where it passed, else the right one, else a node popped from the per-lane stack, which
+    holds only the right children deferred when both passed (the order of the visits changes no
+    result: every number is a function of its node's key). Node keys and numbers are those of
+    CULLING_SPEC 3. Nodes are read from ``bvh.nodes`` (:func:`pack_nodes`), the vertices from
+    ``slots``, one packet ``(position, c_i)`` per slot.
 
     Returns:
         The final :class:`TraversalStats` and the sink's state.
@@ -271,39 +306,44 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, ps: mi.Point3f, cs: mi.Float, seed,
     first_leaf = dr.opaque(mi.UInt32, bvh.first_leaf)
     key_base = dr.opaque(mi.UInt32, bvh.num_nodes)
     leaf_size = bvh.leaf_size  # static: the leaf recursion is unrolled for it
+    nodes = bvh.nodes if bvh.nodes is not None else pack_nodes(bvh)
 
-    def may_contain(k, xi_min, active):
-        """Box test of tree node k (always True without culling)."""
+    def node(k, active):
+        """Tree node ``k``: (box_min, box_max, cmax, count), two packet gathers."""
+        a = dr.gather(mi.Vector4f, nodes, 2 * k + 2, active)
+        b = dr.gather(mi.Vector4f, nodes, 2 * k + 3, active)
+        return (mi.Point3f(a.x, a.y, a.z), mi.Point3f(b.x, b.y, b.z), a.w,
+                dr.reinterpret_array(mi.UInt32, b.w))
+
+    def may_contain(box, xi_min, active):
+        """Box test of a tree node (always True without culling)."""
         if not culling:
             return active
-        return active & node_may_contain(
-            lobes, dr.gather(mi.Point3f, bvh.box_min, k, active),
-            dr.gather(mi.Point3f, bvh.box_max, k, active),
-            dr.gather(mi.Float, bvh.cmax, k, active), xi_min, kind)
+        box_min, box_max, cmax, _ = box
+        return active & node_may_contain(lobes, box_min, box_max, cmax, xi_min, kind)
 
     # Root [CULLING_SPEC 3]: xi_min = xi / |L|, b = 1 / |L| (count gathered: an exact division).
     zero = dr.zeros(mi.UInt32, n_eye)
-    n_root = mi.Float(dr.gather(mi.UInt32, bvh.count, zero))
+    root = node(zero, True)
+    n_root = mi.Float(root[3])
     xi_root = uniform(seed, eye_id, zero, _STREAM_ROOT)
     depth_cap = stack_size(bvh)
     stack = dr.alloc_local(_StackEntry, depth_cap)
-    stack[zero] = _StackEntry(zero, xi_root / n_root, 1.0 / n_root)
-    root_in = may_contain(zero, xi_root / n_root, dr.full(mi.Bool, True, n_eye))
+    cur = _StackEntry(zero, xi_root / n_root, 1.0 / n_root)
+    visiting = may_contain(root, xi_root / n_root, dr.full(mi.Bool, True, n_eye))
     # Full width: a width-1 local-memory index makes LLVM lanes share a slot (MITSUBA_NOTES).
-    sp = dr.select(root_in, dr.full(mi.UInt32, 1, n_eye), 0)
+    sp = dr.zeros(mi.UInt32, n_eye)
     one = dr.full(mi.UInt32, 1, n_eye)
     stats = TraversalStats(one, dr.zeros(mi.UInt32, n_eye), dr.zeros(mi.UInt32, n_eye),
                            dr.zeros(mi.UInt32, n_eye))
     extra = sink.init(n_eye)
 
     def test_vertex(slot, xi, active, stats, out):
-        light = dr.gather(mi.UInt32, bvh.order, slot, active)
-        y = dr.gather(mi.Point3f, ps, slot, active)
-        cy = dr.gather(mi.Float, cs, slot, active)
-        accept = active & candidate_mask(lobes, y, cy, xi, kind)
+        y = dr.gather(mi.Vector4f, slots, slot, active)  # (position, c_i)
+        accept = active & candidate_mask(lobes, mi.Point3f(y.x, y.y, y.z), y.w, xi, kind)
         stats.vertices += dr.select(active, 1, 0)
         stats.candidates += dr.select(accept, 1, 0)
-        out.append((light, xi, accept))
+        out.append((dr.gather(mi.UInt32, bvh.order, slot, accept), xi, accept))
 
     def virtual(start, size, max_size, xi_min, b, active, stats, out):
         """Virtual node (start, size) with size <= max_size (static) [CULLING_SPEC 3]; appends
@@ -317,13 +357,11 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, ps: mi.Point3f, cs: mi.Float, seed,
         virtual(start, n0, (max_size + 1) // 2, xl, bl, active & (n0 > 0), stats, out)
         virtual(start + n0, n1, max_size // 2, xr, br, active & (n1 > 0), stats, out)
 
-    def cond(sp, stack, stats, extra):
-        return sp > 0
+    def cond(visiting, cur, sp, stack, stats, extra):
+        return visiting
 
-    def body(sp, stack, stats, extra):
-        sp = sp - 1
-        e = stack.read(sp)
-        k, xi_min, b = e.k, e.xi_min, e.b
+    def body(visiting, cur, sp, stack, stats, extra):
+        k, xi_min, b = cur.k, cur.xi_min, cur.b
         stats.iterations += 1
         is_leaf = k >= first_leaf
         internal = ~is_leaf
@@ -334,29 +372,34 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, ps: mi.Point3f, cs: mi.Float, seed,
         virtual((k - first_leaf) * leaf_size, cnt, leaf_size, xi_min, b, is_leaf, stats, out)
         extra = sink.emit(lane, out, extra)
 
-        # Internal node: children's numbers, box tests, pushes.
+        # Internal node: children's numbers and box tests.
         kl, kr = 2 * k + 1, 2 * k + 2
-        n0 = dr.gather(mi.UInt32, bvh.count, kl, internal)
-        n1 = dr.gather(mi.UInt32, bvh.count, kr, internal)
+        left, right = node(kl, internal), node(kr, internal)
+        n0, n1 = left[3], right[3]
         (xl, bl), (xr, br) = _split(seed, eye_id, k, n0, n1, xi_min, b,
                                     internal & (n0 > 0) & (n1 > 0))
         has_l, has_r = internal & (n0 > 0), internal & (n1 > 0)
         stats.nodes += dr.select(has_l, 1, 0) + dr.select(has_r, 1, 0)
-        # The bound of stack_size() makes the `sp < depth_cap` guards no-ops; they are kept
+        in_l, in_r = may_contain(left, xl, has_l), may_contain(right, xr, has_r)
+        # The bound of stack_size() makes the `sp < depth_cap` guard a no-op; it is kept
         # because Dr.Jit 1.5 (LLVM) caches kernels regardless of their local-memory size:
         # without a literal that depends on the size, a kernel compiled for a smaller stack is
         # reused for a deeper tree and overflows (segfault).
-        push_r = may_contain(kr, xr, has_r) & (sp < depth_cap)
-        stack.write(_StackEntry(kr, xr, br), sp, push_r)
-        sp = sp + dr.select(push_r, 1, 0)
-        push_l = may_contain(kl, xl, has_l) & (sp < depth_cap)
-        stack.write(_StackEntry(kl, xl, bl), sp, push_l)
-        sp = sp + dr.select(push_l, 1, 0)
-        return sp, stack, stats, extra
+        push = in_l & in_r & (sp < depth_cap)
+        stack.write(_StackEntry(kr, xr, br), sp, push)
+        sp = sp + dr.select(push, 1, 0)
+        pop = ~in_l & ~in_r & (sp > 0)
+        sp = sp - dr.select(pop, 1, 0)
+        popped = stack.read(sp, pop)
+        cur = _StackEntry(dr.select(in_l, kl, dr.select(in_r, kr, popped.k)),
+                          dr.select(in_l, xl, dr.select(in_r, xr, popped.xi_min)),
+                          dr.select(in_l, bl, dr.select(in_r, br, popped.b)))
+        visiting = in_l | in_r | pop
+        return visiting, cur, sp, stack, stats, extra
 
-    sp, stack, stats, extra = dr.while_loop(
-        (sp, stack, stats, extra), cond, body, mode="symbolic",
-        labels=("sp", "stack", "stats", "extra"), label="bslc_traversal")
+    visiting, cur, sp, stack, stats, extra = dr.while_loop(
+        (visiting, cur, sp, stack, stats, extra), cond, body, mode="symbolic",
+        labels=("visiting", "cur", "sp", "stack", "stats", "extra"), label="bslc_traversal")
     return stats, extra
 
 
@@ -476,10 +519,10 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
         z = mi.UInt32()
         return Candidates(z, mi.UInt32(), mi.Float(), TraversalStats(z, z, z, z))
 
-    # Slot-ordered copies: the traversal reads vertices in slot order (coherent gathers).
+    # Slot-ordered (position, c_i) packets: the traversal reads vertices in slot order.
     ps = dr.gather(mi.Point3f, positions, bvh.order)
-    cs = dr.gather(mi.Float, c, bvh.order)
-    args = (bvh, lobes, ps, cs, seed, eye_offset, culling, kind)
+    slots = _packets([ps.x, ps.y, ps.z, dr.gather(mi.Float, c, bvh.order)], bvh.n)
+    args = (bvh, lobes, slots, seed, eye_offset, culling, kind)
 
     ls = bvh.leaf_size
     if emit == "count":

@@ -39,6 +39,7 @@ from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
 from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
+from .search import group_starts
 from .vertex_cache import LightVertices, VertexCache, bytes_per_vertex
 
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
@@ -82,10 +83,10 @@ def sum_per_group(value, group: mi.UInt32, n_groups: int):
     for a seed where atomic adds of many lanes into one pixel would depend on thread scheduling.
     """
     dr.eval(value)
-    count = dr.zeros(mi.UInt32, n_groups)
-    dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), group)
-    k = dr.prefix_sum(count)  # exclusive: each group's first value
-    end = k + count
+    starts = group_starts(group, n_groups)
+    g = dr.arange(mi.UInt32, n_groups)
+    k, end = dr.gather(mi.UInt32, starts, g), dr.gather(mi.UInt32, starts, g + 1)
+    count = end - k
     total = dr.zeros(type(value), n_groups)
     while dr.hint(k < end, label="sum per group"):
         total += dr.gather(type(value), value, k, k < end)

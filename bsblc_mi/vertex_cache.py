@@ -15,6 +15,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from .search import lower_bound
+
 
 
 class LightVertices:
@@ -211,16 +213,7 @@ class VertexCache:
 
     def count_below(self, bounds) -> mi.UInt32:
         """For each bound (an array of the key type), the number of cached vertices whose key is
-        smaller: the vertices ``[0, count)`` after ``finish`` (a binary search in the sorted
-        keys, one lane per bound; the size is an opaque value, so that a new size does not
-        compile a new kernel)."""
-        keys, size = self._sorted_keys, self.size
-        if keys is None or size > self.capacity:
+        smaller: the vertices ``[0, count)`` after ``finish`` (search.py)."""
+        if self._sorted_keys is None or self.size > self.capacity:
             return dr.zeros(mi.UInt32, dr.width(bounds))
-        lo = dr.zeros(mi.UInt32, dr.width(bounds))
-        hi = dr.full(mi.UInt32, 0, dr.width(bounds)) + dr.opaque(mi.UInt32, size)
-        for _ in range(self.capacity.bit_length() + 1):  # enough halvings of [0, size]
-            mid = (lo + hi) >> 1
-            below = (mid < hi) & (dr.gather(type(keys), keys, mid, mid < hi) < bounds)
-            lo, hi = dr.select(below, mid + 1, lo), dr.select(below, hi, mid)
-        return lo
+        return lower_bound(self._sorted_keys, self.size, bounds, max_size=self.capacity)
