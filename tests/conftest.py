@@ -5,7 +5,17 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-mi.set_variant(os.environ.get("BSBLC_TEST_VARIANT", "llvm_ad_rgb"))
+VARIANT = os.environ.get("BSBLC_TEST_VARIANT", "llvm_ad_rgb")
+mi.set_variant(VARIANT)
+
+
+@pytest.fixture(autouse=True)
+def restore_variant():
+    """Tests that switch variants (test_registry.py) must not leave the next tests in another
+    one: classes and structures defined at import time belong to the session's variant."""
+    yield
+    if mi.variant() != VARIANT:
+        mi.set_variant(VARIANT)
 
 
 @pytest.fixture(scope="module")
