@@ -110,7 +110,8 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
     try:
         for i in range(passes):
             wall += timed_pass(scene, integrator, seed + i)["wall_s"]
-        out = {k: 1e3 * v / passes for k, v in spent.items()}
+        # Per pass: a render of SPP samples runs each stage SPP times (develop once).
+        out = {k: 1e3 * v / (passes * SPP) for k, v in spent.items()}
         # The same eye pass without its cache connections (the eye stage is told the cache is
         # empty): what a pass would cost if connections were free.
         spent["trace_eye_paths"] = 0.0
@@ -121,7 +122,7 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
         integrator.trace_eye_paths = no_connections
         for i in range(passes):
             timed_pass(scene, integrator, seed + i)
-        out["eye_no_connections"] = 1e3 * spent["trace_eye_paths"] / passes
+        out["eye_no_connections"] = 1e3 * spent["trace_eye_paths"] / (passes * SPP)
     finally:
         for key in STAGES:
             delattr(integrator, key)

@@ -265,9 +265,9 @@ def test_cli_reference_and_compare(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
     "since lvc_bpt's kernels are frozen (fourth session) an lvc_bpt pass at 48x48 costs about "
-    "1/4 of a bslc_bpt pass, whose culling traversal is not faster (31 of 45 ms of kernels at "
-    "128x128): at equal time lvc_bpt had the lower trimmed relMSE (0.0038 against 0.0052 +- "
-    "0.0014). README, Benchmarks; the traversal's cost is the open problem"))
+    "1/4 of a bslc_bpt pass, whose culling traversal is most of it (about 25 of 35 ms of "
+    "kernels at 128x128): at equal time lvc_bpt had the lower trimmed relMSE (0.0038 against "
+    "0.0052 +- 0.0014). README, Benchmarks; the traversal's cost is the open problem"))
 def test_culling_beats_plain_light_vertex_cache(bsblc_reference, equal_time):
     if "bslc_bpt" not in bsblc_mi.available_integrators():
         pytest.skip("bslc_bpt is not in this installation")
