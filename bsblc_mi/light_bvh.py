@@ -227,7 +227,7 @@ class TraversalStats:
         nodes: tree nodes visited (box-tested).
         vertices: cache vertices reached (their ``P`` evaluated).
         candidates: candidates emitted.
-        iterations: loop iterations (stack pops).
+        iterations: loop iterations (tree nodes visited).
     """
     nodes: mi.UInt32
     vertices: mi.UInt32

@@ -286,6 +286,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         ``max_depth - 1 - d``), one for unlimited depth."""
         return max(self.max_depth - 1, 1) if self.max_depth > 0 else 1
 
+    def _order_key_type(self, n_light: int):
+        """Type of the cache's order keys ``class * n_light + path``: 32 bits where they fit."""
+        return mi.UInt64 if self._length_classes * n_light >= 2**32 else mi.UInt32
+
     # --- render ------------------------------------------------------------------------------
     def render(self, scene: mi.Scene, sensor=0, seed: int = 0, spp: int = 0, develop: bool = True,
                evaluate: bool = True):
@@ -462,8 +466,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         cache's ``buffers()``."""
         # Order keys (length class, light path): the cache is read in that order, so that the
         # vertices a depth limit allows are a prefix of it (connectable_counts).
-        classes = self._length_classes
-        key_type = mi.UInt64 if classes * n_light >= 2**32 else mi.UInt32
+        classes, key_type = self._length_classes, self._order_key_type(n_light)
         cache = VertexCache(capacity, key_type=key_type)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, n_light)
@@ -722,9 +725,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         (all of them for unlimited depth), the first ``counts[i]`` in the cache's order (its keys
         are (length class, light path)). An eye vertex at depth ``d`` draws its connections among
         the first ``counts[max_depth - 2 - d]``: the others would exceed ``max_depth``."""
-        classes = self._length_classes
-        key_type = mi.UInt64 if classes * n_light >= 2**32 else mi.UInt32
-        bounds = (dr.arange(key_type, classes) + 1) * n_light
+        key_type = self._order_key_type(n_light)
+        bounds = (dr.arange(key_type, self._length_classes) + 1) * n_light
         return cache.count_below(bounds)
 
     @dr.syntax

@@ -172,7 +172,8 @@ class VertexCache:
         self.vertices = PackedVertices(data, dr.zeros(mi.UInt32, 1))
         # Opaque: the capacity changes from pass to pass and must not recompile the light pass.
         self._capacity = dr.opaque(mi.UInt32, self.capacity)
-        self._sorted_keys = None
+        self._sorted_keys = None  # the keys in order (finish)
+        self.size = 0  # vertices appended (finish)
 
     def buffers(self) -> tuple:
         """The arrays ``append`` writes: records, order keys, counter."""
