@@ -18,7 +18,7 @@ visited) draws exactly the same numbers: it is the oracle of the culled traversa
 Candidates are emitted with one ``scatter_inc`` per leaf into a buffer of leaf-sized blocks of
 estimated capacity (rerun once with the exact size on overflow; unused entries compacted away), or
 with a counting pass, ``prefix_sum`` and a filling pass (``emit='count'``), then sorted by
-``(eye, light)`` with one 64-bit key.
+``(eye, light)`` with one key (32 bits where it fits).
 """
 from __future__ import annotations
 
@@ -479,9 +479,13 @@ def _check_budget(count: int, max_candidates: int) -> None:
             f"find_candidates: {count} candidates exceed the limit of {max_candidates}")
 
 
-def _sorted(eye: mi.UInt32, light: mi.UInt32, xi: mi.Float):
-    """The candidates sorted by (eye, light) with one unique 64-bit key."""
-    key = (mi.UInt64(eye) << 32) | mi.UInt64(light)
+def _sorted(eye: mi.UInt32, light: mi.UInt32, xi: mi.Float, n_eye: int, n_light: int):
+    """The candidates sorted by (eye, light) with one unique key ``eye * n_light + light``:
+    32 bits where ``n_eye * n_light`` fits (half the radix passes of a 64-bit key), else 64."""
+    if n_eye * n_light < 2**32:
+        key = eye * dr.opaque(mi.UInt32, n_light) + light  # opaque: no kernel per cache size
+    else:
+        key = (mi.UInt64(eye) << 32) | mi.UInt64(light)
     perm = dr.argsort(key)
     return tuple(dr.gather(type(v), v, perm) for v in (eye, light, xi))
 
@@ -554,5 +558,5 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
     eye, light, xi = sink.compact(used)
     if dr.width(eye) == 0:
         return Candidates(eye, light, xi, stats)
-    eye, light, xi = _sorted(eye, light, xi)
+    eye, light, xi = _sorted(eye, light, xi, n_eye, bvh.n)
     return Candidates(eye, light, xi, stats)
