@@ -3,15 +3,15 @@
 Build [CULLING_SPEC 2]: Morton order of the cache vertices (30-bit codes on a 1024^3 grid, ties
 broken by the original index), leaves of ``leaf_size`` consecutive slots, a complete binary heap
 over the leaves (``2^(D+1) - 1`` nodes, empty leaves on the right), exact AABBs, vertex counts and
-the largest ``c_i`` per node, refitted bottom-up one level at a time with gathers.
+the largest ``c_i`` per node, refitted bottom-up one level (one kernel) at a time with gathers.
 
 Traversal [CULLING_SPEC 3, ALGORITHM.md 3.5 and 4]: one lane per eligible eye vertex runs a
-depth-first symbolic loop with a per-lane stack of tree nodes in local memory, each with its
-semi-stratified ``(xi_min, b)`` [talk Eqs. 3, 4]. Children are box-tested with
-:func:`bsblc_mi.lobe.node_may_contain` before they are pushed; a popped leaf runs the recursion
-over the virtual nodes of its slot list in registers (unrolled at trace time), and each vertex
-(virtual node of size 1, random number ``xi_min``) becomes a candidate when ``xi < P``
-(:func:`bsblc_mi.lobe.candidate_mask`).
+depth-first symbolic loop over tree nodes, each with its semi-stratified ``(xi_min, b)`` [talk
+Eqs. 3, 4]: the node to visit next in registers, deferred siblings on a per-lane stack in local
+memory. Children are box-tested with :func:`bsblc_mi.lobe.node_may_contain` (nodes read as packed
+records, :func:`pack_nodes`); a visited leaf runs the recursion over the virtual nodes of its slot
+list in registers (unrolled at trace time), and each vertex (virtual node of size 1, random number
+``xi_min``) becomes a candidate when ``xi < P`` (:func:`bsblc_mi.lobe.candidate_mask`).
 All random numbers come from :func:`bsblc_mi.rng.uniform`, so ``culling=False`` (every node
 visited) draws exactly the same numbers: it is the oracle of the culled traversal.
 
