@@ -3,7 +3,7 @@
 Build [CULLING_SPEC 2]: Morton order of the cache vertices (30-bit codes on a 1024^3 grid, ties
 broken by the original index), leaves of ``leaf_size`` consecutive slots, a complete binary heap
 over the leaves (``2^(D+1) - 1`` nodes, empty leaves on the right), exact AABBs, vertex counts and
-the largest ``c_i`` per node, refitted bottom-up one level (one kernel) at a time with gathers.
+the largest ``c_i`` per node, refitted bottom-up three levels per kernel.
 
 Traversal [CULLING_SPEC 3, ALGORITHM.md 3.5 and 4]: one lane per eligible eye vertex runs a
 depth-first symbolic loop over tree nodes, each with its semi-stratified ``(xi_min, b)`` [talk
@@ -35,6 +35,8 @@ from .rng import uniform
 _MORTON_RES = 1024
 #: Floor of the per-axis extent, so that a flat or single-point cache quantises to 0.
 _MIN_EXTENT = 1e-30
+#: Tree levels the BVH refit folds per kernel (build_light_bvh).
+_REFIT_LEVELS = 3
 #: Random-number streams [CULLING_SPEC 3].
 _STREAM_CHOICE, _STREAM_NEW_MIN, _STREAM_ROOT = 0, 1, 2
 
@@ -102,6 +104,36 @@ def morton_codes(positions: mi.Point3f) -> mi.UInt32:
     return codes
 
 
+def _fold_levels(base: tuple, base_level: int, top: int, bottom: int) -> tuple:
+    """(box_min, box_max, cmax, count) of the heap nodes on levels ``top .. bottom`` (heap
+    indices ``2^top - 1`` to ``2^(bottom + 1) - 2``; ``bottom <= base_level``) folded from
+    the evaluated node arrays ``base`` of level ``base_level``, in one kernel: node ``k`` on
+    level ``d`` covers the ``2^(base_level - d)`` base nodes from ``(k + 1 - 2^d) 2^(base_level
+    - d)`` on (a symbolic loop; all lanes of one level take the same number of iterations)."""
+    lo, hi, cm, cnt = base
+    first = (1 << top) - 1
+    n = (1 << (bottom + 1)) - 1 - first
+    k = dr.arange(mi.UInt32, n) + first
+    level = 31 - dr.lzcnt(k + 1)
+    span_log = base_level - level
+    i = (k + 1 - (mi.UInt32(1) << level)) << span_log
+    end = i + (mi.UInt32(1) << span_log)
+
+    def fold(i, box_min, box_max, cmax, count):
+        return (i + 1, dr.minimum(box_min, dr.gather(mi.Point3f, lo, i)),
+                dr.maximum(box_max, dr.gather(mi.Point3f, hi, i)),
+                dr.maximum(cmax, dr.gather(mi.Float, cm, i)), count + dr.gather(mi.UInt32, cnt, i))
+
+    state = (i, dr.full(mi.Point3f, dr.inf, n), dr.full(mi.Point3f, -dr.inf, n),
+             dr.zeros(mi.Float, n), dr.zeros(mi.UInt32, n))
+    _, box_min, box_max, cmax, count = dr.while_loop(
+        state, lambda i, *_: i < end, fold,
+        labels=("i", "box_min", "box_max", "cmax", "count"), label="bvh refit")
+    out = (box_min, box_max, cmax, count)
+    dr.eval(out)
+    return out
+
+
 def build_light_bvh(positions: mi.Point3f, c: mi.Float, leaf_size: int = 4) -> LightBVH:
     """Build the light-vertex BVH of CULLING_SPEC 2 with vectorized operations only.
 
@@ -153,29 +185,24 @@ def build_light_bvh(positions: mi.Point3f, c: mi.Float, leaf_size: int = 4) -> L
     cnt = mi.UInt32(dr.select(start < n_op, dr.minimum(n_op - dr.minimum(start, n_op), leaf_size),
                               0))
 
-    # Refit bottom-up, one kernel per level: level d has 2^d nodes, at heap index 2^d - 1 on, so
-    # the heap is the levels concatenated from the root down.
-    levels = [None] * (depth + 1)
-    levels[depth] = (lo, hi, cm, cnt)
-    dr.eval(levels[depth])
-    for d in range(depth - 1, -1, -1):
-        lo, hi, cm, cnt = levels[d + 1]
-        i = dr.arange(mi.UInt32, 1 << d)
-        left, right = 2 * i, 2 * i + 1
-        levels[d] = (
-            dr.minimum(dr.gather(mi.Point3f, lo, left), dr.gather(mi.Point3f, lo, right)),
-            dr.maximum(dr.gather(mi.Point3f, hi, left), dr.gather(mi.Point3f, hi, right)),
-            dr.maximum(dr.gather(mi.Float, cm, left), dr.gather(mi.Float, cm, right)),
-            dr.gather(mi.UInt32, cnt, left) + dr.gather(mi.UInt32, cnt, right))
-        dr.eval(levels[d])
-
-    def heap(field: int):
-        parts = [level[field] for level in levels]
-        if dr.depth_v(parts[0]) == 1:
-            return dr.concat(parts)
-        return type(parts[0])(*(dr.concat([q[a] for q in parts]) for a in range(3)))
-
-    box_min, box_max, cmax, count = heap(0), heap(1), heap(2), heap(3)
+    # Refit bottom-up, _REFIT_LEVELS levels per kernel, each node folded from its range of
+    # nodes on the level below the kernel's levels: a third of the kernels of one per level, for
+    # at most 1.7 times the reads.
+    heap = (dr.empty(mi.Point3f, num_nodes), dr.empty(mi.Point3f, num_nodes),
+            dr.empty(mi.Float, num_nodes), dr.empty(mi.UInt32, num_nodes))
+    base, base_level = (lo, hi, cm, cnt), depth
+    dr.eval(base)
+    for dst, value in zip(heap, base):  # the leaf level
+        dr.scatter(dst, value, dr.arange(mi.UInt32, width) + (width - 1))
+    while base_level > 0:
+        top = max(base_level - _REFIT_LEVELS, 0)
+        nodes = _fold_levels(base, base_level, top, base_level - 1)
+        first = (1 << top) - 1
+        for dst, value in zip(heap, nodes):
+            dr.scatter(dst, value, dr.arange(mi.UInt32, dr.width(value)) + first)
+        base = tuple(dr.gather(type(a), a, dr.arange(mi.UInt32, 1 << top)) for a in nodes)
+        base_level = top
+    box_min, box_max, cmax, count = heap
     dr.eval(box_min, box_max, count, cmax, order)
     bvh = LightBVH(box_min=box_min, box_max=box_max, count=count, cmax=cmax, order=order,
                    depth=depth, leaf_size=leaf_size, num_nodes=num_nodes, n=n)
