@@ -408,9 +408,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         temporaries) would exceed ``memory_budget_mb``. Fewer light paths only change the
         techniques' counts, which the MIS weights and the light-tracing scale take into account."""
         wanted = n_pixels * self.light_paths
-        # The cache is allocated 25% above the guess; per slot its record, the sort key and
-        # order, and the sort's temporaries (about 16 bytes).
-        bytes_per_path = 1.25 * max(self._cache_guess, 1e-3) * (bytes_per_vertex() + 24)
+        # The cache is allocated 25% above the guess; per slot its record, the order key (also
+        # kept sorted) and the order, and the sort's temporaries (about 16 bytes).
+        key_bytes = 8 if self._order_key_type(wanted) is mi.UInt64 else 4
+        bytes_per_path = (1.25 * max(self._cache_guess, 1e-3)
+                          * (bytes_per_vertex() + 2 * key_bytes + 4 + 16))
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
         cap = round_down_coarse(cap)
         if cap < wanted:
