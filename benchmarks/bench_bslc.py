@@ -350,10 +350,10 @@ def patch_opaque_seed() -> None:
     from bsblc_mi import light_bvh as lb
     original = lb._traverse
 
-    def traverse(bvh, lobes, ps, cs, seed, *rest):
+    def traverse(bvh, lobes, slots, seed, *rest):
         if isinstance(seed, int):
             seed = dr.opaque(mi.UInt32, seed)
-        return original(bvh, lobes, ps, cs, seed, *rest)
+        return original(bvh, lobes, slots, seed, *rest)
 
     lb._traverse = traverse
 

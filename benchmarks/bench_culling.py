@@ -65,26 +65,24 @@ def run(sizes, n_eye, alpha, target, leaf_size, repeats, emit_modes):
         dr.eval(pos, c)
         t_b0, t_b, bvh = timed(lambda: lb.build_light_bvh(pos, c, leaf_size), repeats)
         for emit in emit_modes:
-            ps = dr.gather(mi.Point3f, pos, bvh.order)
-            cs = dr.gather(mi.Float, c, bvh.order)
-            dr.eval(ps, cs)
+            slots = lb.slot_packets(bvh, pos, c)
 
             def traverse():
                 if emit == "count":
-                    stats, _ = lb._traverse(bvh, lobes, ps, cs, 7, 0, True, "bound",
+                    stats, _ = lb._traverse(bvh, lobes, slots, 7, 0, True, "bound",
                                             lb._CountSink())
                     total = int(dr.sum(stats.candidates)[0])
                     sink = lb._BufferSink(total, leaf_size, dr.prefix_sum(stats.candidates))
                 else:
                     sink = lb._BufferSink(16 * n_eye, leaf_size)
-                stats, _ = lb._traverse(bvh, lobes, ps, cs, 7, 0, True, "bound", sink)
+                stats, _ = lb._traverse(bvh, lobes, slots, 7, 0, True, "bound", sink)
                 dr.eval(stats, sink.eye, sink.light, sink.xi, sink.counter)
                 return stats, sink
 
             t_t0, t_t, (stats, sink) = timed(traverse, repeats)
             used = (int(sink.counter[0]) * leaf_size if emit == "inc"
                     else int(dr.sum(stats.candidates)[0]))
-            t_s0, t_s, _ = timed(lambda: lb._sorted(*sink.compact(used)), repeats)
+            t_s0, t_s, _ = timed(lambda: lb._sorted(*sink.compact(used), n_eye, n), repeats)
             rows.append(dict(
                 n=n, emit=emit, depth=bvh.depth, build=t_b, build0=t_b0, trav=t_t, trav0=t_t0,
                 sort=t_s, sort0=t_s0, rate=n_eye / t_t,

@@ -112,16 +112,21 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
             wall += timed_pass(scene, integrator, seed + i)["wall_s"]
         # Per pass: a render of SPP samples runs each stage SPP times (develop once).
         out = {k: 1e3 * v / (passes * SPP) for k, v in spent.items()}
-        # The same eye pass without its cache connections (the eye stage is told the cache is
-        # empty): what a pass would cost if connections were free.
+        # The same eye pass without its cache connections (no cached vertex counts as
+        # connectable; opaque, so that the frozen eye kernel replays): what a pass would cost
+        # if connections were free.
         spent["trace_eye_paths"] = 0.0
-        with_connections = integrator.trace_eye_paths
 
-        def no_connections(scene_, sensor, table, cache, size, *rest):
-            return with_connections(scene_, sensor, table, cache, 0, *rest)
-        integrator.trace_eye_paths = no_connections
-        for i in range(passes):
-            timed_pass(scene, integrator, seed + i)
+        def no_connections(cache, n_light):
+            counts = dr.zeros(mi.UInt32, integrator._length_classes)
+            dr.make_opaque(counts)
+            return counts
+        integrator.connectable_counts = no_connections
+        try:
+            for i in range(passes):
+                timed_pass(scene, integrator, seed + i)
+        finally:
+            del integrator.connectable_counts
         out["eye_no_connections"] = 1e3 * spent["trace_eye_paths"] / (passes * SPP)
     finally:
         for key in STAGES:
@@ -335,7 +340,7 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                       "passes with a sync after each stage; `light` = light subpaths + cache "
                       "fill, `camera` = light tracing t=1, `eye` = eye subpaths with emitter "
                       "hits, NEE and cache connections, `eye w/o conn.` = the same eye pass "
-                      "told the cache is empty, `develop` = the films; `path` = the median path "
+                      "told no cached vertex can be connected, `develop` = the films; `path` = the median path "
                       "pass above; `floor` = (light + camera + eye w/o conn.) / path, the ratio "
                       "a pass would have if cache connections were free; `conn. / eye vertex` = "
                       "cache connections tested per eye subpath vertex, E[n_c] = |C| / N; `rays "

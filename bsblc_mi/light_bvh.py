@@ -107,7 +107,8 @@ def morton_codes(positions: mi.Point3f) -> mi.UInt32:
 def _fold_levels(base: tuple, base_level: int, top: int, bottom: int) -> tuple:
     """(box_min, box_max, cmax, count) of the heap nodes on levels ``top .. bottom`` (heap
     indices ``2^top - 1`` to ``2^(bottom + 1) - 2``; ``bottom <= base_level``) folded from
-    the evaluated node arrays ``base`` of level ``base_level``, in one kernel: node ``k`` on
+    the evaluated node arrays ``base`` whose first ``2^base_level`` entries are the nodes of
+    level ``base_level``, in one kernel: node ``k`` on
     level ``d`` covers the ``2^(base_level - d)`` base nodes from ``(k + 1 - 2^d) 2^(base_level
     - d)`` on (a symbolic loop; all lanes of one level take the same number of iterations)."""
     lo, hi, cm, cnt = base
@@ -200,8 +201,7 @@ def build_light_bvh(positions: mi.Point3f, c: mi.Float, leaf_size: int = 4) -> L
         first = (1 << top) - 1
         for dst, value in zip(heap, nodes):
             dr.scatter(dst, value, dr.arange(mi.UInt32, dr.width(value)) + first)
-        base = tuple(dr.gather(type(a), a, dr.arange(mi.UInt32, 1 << top)) for a in nodes)
-        base_level = top
+        base, base_level = nodes, top  # level `top` is the first 2^top entries of `nodes`
     box_min, box_max, cmax, count = heap
     dr.eval(box_min, box_max, count, cmax, order)
     bvh = LightBVH(box_min=box_min, box_max=box_max, count=count, cmax=cmax, order=order,
@@ -220,6 +220,13 @@ def _packets(values: list, n: int, first: int = 0) -> mi.Float:
         dr.scatter(out, mi.Vector4f(*values[4 * q:4 * q + 4]), i * per + q)
     dr.eval(out)
     return out
+
+
+def slot_packets(bvh: LightBVH, positions: mi.Point3f, c: mi.Float) -> mi.Float:
+    """The vertices in slot order as one packet ``(position, c_i)`` each (the traversal's
+    ``slots``): a leaf reads its vertices with one packet gather each, in slot order."""
+    ps = dr.gather(mi.Point3f, positions, bvh.order)
+    return _packets([ps.x, ps.y, ps.z, dr.gather(mi.Float, c, bvh.order)], bvh.n)
 
 
 def pack_nodes(bvh: LightBVH) -> mi.Float:
@@ -550,10 +557,7 @@ def find_candidates(bvh: LightBVH, lobes: EyeLobe, positions: mi.Point3f, c: mi.
         z = mi.UInt32()
         return Candidates(z, mi.UInt32(), mi.Float(), TraversalStats(z, z, z, z))
 
-    # Slot-ordered (position, c_i) packets: the traversal reads vertices in slot order.
-    ps = dr.gather(mi.Point3f, positions, bvh.order)
-    slots = _packets([ps.x, ps.y, ps.z, dr.gather(mi.Float, c, bvh.order)], bvh.n)
-    args = (bvh, lobes, slots, seed, eye_offset, culling, kind)
+    args = (bvh, lobes, slot_packets(bvh, positions, c), seed, eye_offset, culling, kind)
 
     ls = bvh.leaf_size
     if emit == "count":

@@ -685,10 +685,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         put into the eye blocks (and the BSLC roulette of bslc_bpt)."""
         film = sensor.film()
         width, height = film.crop_size()
-        # At most the first `size` vertices (all of them; fewer where a caller says so).
-        # (Opaque: a literal size would compile a new kernel every pass.)
-        connectable = dr.minimum(self.connectable_counts(cache, n_light),
-                                 dr.opaque(mi.UInt32, size))
+        connectable = self.connectable_counts(cache, n_light)
         dr.eval(connectable)
         inputs = EyePassInputs(
             seed=dr.opaque(mi.UInt32, pass_seed), wav_sample=wav_sample,

@@ -18,7 +18,6 @@ import mitsuba as mi
 from .search import lower_bound
 
 
-
 class LightVertices:
     """Structure of arrays of light vertices (a Dr.Jit PyTree)."""
 
