@@ -9,7 +9,8 @@ so that a change of machine load hits both alike. Each pass is ``mi.render(...)`
 of the launched kernels is summed apart, so ``trace+launch`` = wall - kernel time. By default the
 script re-runs itself with an empty Dr.Jit kernel cache (a temporary ``HOME``) so that the warm-up
 shows a cold compile; ``--warm-cache`` keeps ``~/.drjit``. ``--stage-passes`` more lvc_bpt passes
-are split per stage (light subpaths, light tracing, eye subpaths, develop).
+are split per stage (light subpaths, light tracing, eye subpaths, develop), and passes are timed
+without the connections' shadow rays (kernel time with and without them).
 
 Reported per scene: median ms per pass (and the spread), the ratio lvc_bpt / path (the issue's
 target: at most 2.5), light + eye paths per second, cache vertices per pass, the cache's bytes per
@@ -128,6 +129,7 @@ def stage_split(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: i
         finally:
             del integrator.connectable_counts
         out["eye_no_connections"] = 1e3 * spent["trace_eye_paths"] / (passes * SPP)
+        out["connection_rays"] = connection_ray_cost(scene, integrator, 2 * passes + 1, seed)
     finally:
         for key in STAGES:
             delattr(integrator, key)
@@ -179,6 +181,38 @@ def work_counts(scene: mi.Scene, integrator: mi.Integrator, seed: int) -> Dict[s
     out["connections_per_eye_vertex"] = out["connections"] / max(out["eye_vertices"], 1.0)
     out["ray_ratio"] = lvc_rays / path_rays
     return out
+
+
+class _Unoccluded:
+    """Stands in for the scene in ``connect``, whose only use of it is the shadow ray: every
+    connection counts as unoccluded (a wrong image, for timing only)."""
+
+    @staticmethod
+    def ray_test(ray, active=True):
+        return mi.Bool(False)
+
+
+def connection_ray_cost(scene: mi.Scene, integrator: mi.Integrator, passes: int, seed: int
+                        ) -> float:
+    """Ms per pass that the connections' shadow rays cost: the median kernel time of a pass
+    with them minus that without them. Both runs are traced, not frozen (a frozen kernel would
+    replay without calling the stand-in), which changes the Python time but not the kernels; a
+    first pass of each compiles and is not counted."""
+    connect = integrator.connect
+
+    def kernel_ms() -> float:
+        timed_pass(scene, integrator, seed)
+        return 1e3 * statistics.median(timed_pass(scene, integrator, seed + i)["kernel_s"]
+                                       for i in range(passes))
+
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        with_rays = kernel_ms()
+        integrator.connect = lambda _scene, *a, **kw: connect(_Unoccluded(), *a, **kw)
+        try:
+            without_rays = kernel_ms()
+        finally:
+            del integrator.connect
+    return with_rays - without_rays
 
 
 def bench_scene(name: str, res: int, passes: int, light_paths: int, seed: int,
@@ -346,10 +380,14 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                       "cache connections tested per eye subpath vertex, E[n_c] = |C| / N; `rays "
                       "lvc/path` = the rays an lvc_bpt pass traces over those of a path pass, "
                       "counted (work_counts; most added rays are shadow rays, cheaper than "
-                      "closest-hit rays):", "",
+                      "closest-hit rays); `conn. rays` = what the connections' shadow rays "
+                      "cost (median kernel time of a pass with and without them, connection_ray_cost), "
+                      "`w/o conn. rays` = (total - conn. rays) / path, the ratio a pass would "
+                      "have if those rays were free:", "",
                       "| scene | light | camera | eye | eye w/o conn. | develop | other | total "
-                      "| path | floor | conn. / eye vertex | rays lvc/path |",
-                      "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                      "| path | floor | conn. / eye vertex | rays lvc/path | conn. rays "
+                      "| w/o conn. rays |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
             for r in staged:
                 st = r["stages_ms"]
                 path_ms = r['methods']['path']['pass_ms_median']
@@ -361,7 +399,8 @@ def markdown(results: List[Dict], big: Optional[Dict], args) -> str:
                              f"{st['develop_blocks']:.1f} | {st['other']:.1f} | {st['wall']:.1f} | "
                              f"{path_ms:.1f} | {floor:.2f} | "
                              f"{r['work']['connections_per_eye_vertex']:.2f} | "
-                             f"{r['work']['ray_ratio']:.2f} |")
+                             f"{r['work']['ray_ratio']:.2f} | {st['connection_rays']:.1f} | "
+                             f"{(st['wall'] - st['connection_rays']) / path_ms:.2f} |")
             lines.append("")
     if big is not None:
         if big.get("ok"):
