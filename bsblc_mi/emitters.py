@@ -55,6 +55,9 @@ class EmitterTable:
         inv_area = [0.0] * size
         cone_pdf = [0.0] * size
         weight = [0.0] * size
+        sphere_center = [[0.0] * size for _ in range(3)]
+        sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
+        sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         bsphere = scene.bbox().bounding_sphere()
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
@@ -69,6 +72,12 @@ class EmitterTable:
                 area = float(dr.sum(e.get_shape().surface_area())[0])
                 # A zero-area light emits nothing: zero densities make its paths inactive.
                 inv_area[i] = 1.0 / area if area > 0 else 0.0
+                shape = e.get_shape()
+                if shape.shape_type() == int(mi.ShapeType.Sphere):
+                    center, radius, outside2 = self._sphere(shape)
+                    for k in range(3):
+                        sphere_center[k][i] = center[k]
+                    sphere_radius[i], sphere_outside2[i] = radius, outside2
             elif kind[i] == SPOT:
                 cutoff = float(dr.ravel(mi.traverse(e)["cutoff_angle"])[0])
                 cos_cutoff = math.cos(math.radians(cutoff))
@@ -80,9 +89,32 @@ class EmitterTable:
         self.inv_area = mi.Float(inv_area)
         self.cone_pdf = mi.Float(cone_pdf)
         self.pick_pmf = mi.Float(weight)
+        self.sphere_center = mi.Point3f(*sphere_center)
+        self.sphere_radius = mi.Float(sphere_radius)
+        self.sphere_outside2 = mi.Float(sphere_outside2)
+        self.has_sphere = any(r > 0 for r in sphere_radius)
         self.has_area = AREA in kind
         self.has_infinite = any(k in (DIRECTIONAL, ENVIRONMENT) for k in kind)
         self.environment = scene.environment()
+
+    def arrays(self) -> tuple:
+        """The table's arrays (the implicit inputs of a frozen kernel that reads it)."""
+        return (self.kind, self.inv_area, self.cone_pdf, self.pick_pmf, self.sphere_center,
+                self.sphere_radius, self.sphere_outside2)
+
+    @staticmethod
+    def _sphere(shape: mi.Shape) -> tuple:
+        """Centre, radius and the squared distance from the centre beyond which Mitsuba's sphere
+        samples a direction in its cone (``sample_direction``: ``r (1 + RayEpsilon)`` with
+        flipped normals, ``r (1 - RayEpsilon)`` without), from the shape's ``to_world`` as the
+        sphere derives them."""
+        m = dr.ravel(mi.traverse(shape)["to_world"].matrix)  # column-major 4x4
+        m = [float(m[k]) for k in range(16)]
+        center = (m[12], m[13], m[14])
+        radius = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
+        eps = float(mi.math.RayEpsilon)
+        adjusted = radius * (1.0 + eps if shape.has_flipped_normals() else 1.0 - eps)
+        return center, radius, adjusted ** 2
 
     @staticmethod
     def _disk_radius(emitter: mi.Emitter, bsphere: mi.ScalarBoundingSphere3f) -> float:
@@ -133,9 +165,32 @@ class EmitterTable:
         """Next-event density of the light point of ``ds`` seen from ``ref`` (pick included):
         solid angle for area and environment lights; the pick probability alone for delta lights,
         whose position (or direction) is not sampled [ALGORITHM.md 2, SmallVCM ``directPdfW``]."""
-        kind, _, _, pick = self.lookup(ds.emitter, active)
+        kind, inv_area, _, pick = self.lookup(ds.emitter, active)
         nee = scene.pdf_emitter_direction(ref, ds, active & ((kind == AREA) | (kind == ENVIRONMENT)))
+        if self.has_sphere:
+            idx = dr.reinterpret_array(mi.UInt32, ds.emitter)
+            radius = dr.gather(mi.Float, self.sphere_radius, idx, active & (kind == AREA))
+            sphere = active & (radius > 0)
+            nee = dr.select(sphere, pick * self._sphere_pdf(ref, ds, idx, radius, inv_area, sphere),
+                            nee)
         return dr.select((kind == AREA) | (kind == ENVIRONMENT), nee, pick)
+
+    def _sphere_pdf(self, ref: mi.Interaction3f, ds: mi.DirectionSample3f, idx: mi.UInt32,
+                    radius: mi.Float, inv_area: mi.Float, active: mi.Bool) -> mi.Float:
+        """Solid-angle density with which Mitsuba's sphere light samples ``ds`` from ``ref``,
+        pick excluded. Its ``pdf_direction`` tells inside from outside by another test than its
+        ``sample_direction`` (``r / |c - p| < 1 - 2^-24``), so that for points on the sphere
+        (an emitting sphere that also receives) the two disagree on about 18% of the pairs
+        (measured), which biased the MIS sums by +0.2%; here the sampler's own test decides."""
+        center = dr.gather(mi.Point3f, self.sphere_center, idx, active)
+        outside2 = dr.gather(mi.Float, self.sphere_outside2, idx, active)
+        dc2 = dr.squared_norm(center - ref.p)
+        sin2_max = dr.square(radius * dr.rsqrt(dc2))
+        cone = dr.inv_two_pi / (1.0 - dr.safe_sqrt(1.0 - sin2_max))
+        area = inv_area * dr.square(ds.dist) / dr.abs(dr.dot(ds.d, ds.n))
+        pdf = dr.select(dc2 > outside2, cone, area)
+        # The area light emits on the side its normal faces only (Mitsuba's pdf_direction).
+        return dr.select(active & (dr.dot(ds.d, ds.n) < 0), pdf, 0.0)
 
     def is_delta(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]

@@ -445,7 +445,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """The implicit inputs of the frozen kernels (``dr.freeze``'s ``state_fn``): the arrays
         of the emitter table (an argument) and of the BSLC technique (``self.technique``)."""
         table = next(a for a in args if isinstance(a, EmitterTable))
-        state = (table.kind, table.inv_area, table.cone_pdf, table.pick_pmf)
+        state = table.arrays()
         if self.technique is not None:
             state += (self.technique.table, self.technique.c, self.technique.n_light)
         return state

@@ -192,6 +192,41 @@ def test_direct_pdf_matches_nee(case):
         np.testing.assert_allclose(pdf[ok], 1 / (4 * math.pi), rtol=1e-4)
 
 
+@pytest.mark.parametrize("flip", [True, False])
+def test_direct_pdf_of_a_sphere_light_matches_its_sampler(flip):
+    """A sphere light's NEE density equals the one its ``sample_direction`` used, also from
+    points on the sphere itself (an emitting sphere that receives its own light, or a point
+    just outside a lamp) and from points at a distance. Mitsuba's ``pdf_direction`` decides
+    inside or outside by another test and disagrees for many points on the sphere, which biased
+    the MIS sums (the sphere furnace in test_lvc_bpt.py)."""
+    scene = mi.load_dict({"type": "scene", "second": {  # the light is not emitter 0
+        "type": "point", "position": [5, 5, 5], "intensity": {"type": "rgb", "value": 1}},
+        "sphere": {"type": "sphere", "flip_normals": flip,
+                   "to_world": mi.ScalarTransform4f().translate([0.3, -0.2, 0.1]).scale(1.3),
+                   "emitter": {"type": "area"}}})
+    table = EmitterTable(scene)
+    sphere = next(s for s in scene.shapes() if s.is_emitter())
+    sampler = _samples(9)
+    on_sphere = sphere.sample_position(0.0, sampler.next_2d())
+    ref = dr.zeros(mi.SurfaceInteraction3f, N)
+    # half of the points on the sphere (as sampled: some fall numerically outside), half at
+    # 1.5 to 3 radii from its centre (outside, so that the cone is sampled)
+    lane = dr.arange(mi.UInt32, N)
+    scale = dr.select(lane < N // 2, 1.0, 1.5 + 1.5 * sampler.next_1d())
+    ref.p = mi.Point3f(0.3, -0.2, 0.1) + (on_sphere.p - mi.Point3f(0.3, -0.2, 0.1)) * scale
+    ref.n = on_sphere.n
+    ds, _ = scene.sample_emitter_direction(ref, sampler.next_2d(), False)
+    pdf = np.asarray(table.direct_pdf(scene, ref, ds, mi.Bool(True)), dtype=np.float64)
+    on_light = np.asarray(ds.emitter == mi.EmitterPtr(sphere.emitter()), dtype=bool)
+    np.testing.assert_allclose(pdf[~on_light], 0.5)  # the point light: its pick probability
+    # The light emits on the side its normal faces: elsewhere its density is 0, as Mitsuba's
+    # pdf_emitter_direction has it (the sample's weight is 0 there, its pdf is not).
+    ok = on_light & np.asarray((ds.pdf > 0) & (dr.dot(ds.d, ds.n) < 0), dtype=bool)
+    assert ok[: N // 2].sum() > 100 and ok[N // 2:].sum() >= (0 if flip else 100)
+    np.testing.assert_allclose(pdf[ok], np.asarray(ds.pdf, dtype=np.float64)[ok], rtol=1e-5)
+    assert np.all(pdf[on_light & ~ok] == 0)
+
+
 def test_pick_probability_with_two_emitters():
     """Sampling weights 1 and 3: the table's pick pmf equals Mitsuba's ``pdf_emitter``."""
     scene = mi.load_dict(diffuse_box(occluder=False, emitter={

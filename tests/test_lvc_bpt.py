@@ -166,13 +166,11 @@ def test_cube_furnace_is_exact():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "Mitsuba 3.9.1's sphere: scene.pdf_emitter_direction disagrees with the ds.pdf of "
-    "sample_emitter_direction (ratio 0.5 .. 38) for ~12% of reference points on the sphere "
-    "(those numerically just outside it); the MIS weights use it, giving +0.23% +- 0.03% "
-    "(max_depth 2..4) while each technique alone is exact"))
 def test_sphere_furnace_is_exact():
-    check_furnace("sphere", 3, replicas=16, spp=64, max_detectable_rel=0.001)
+    # An emitting sphere that receives its own light: Mitsuba's sphere pdf_direction disagrees
+    # with its sampler for points on the sphere, which gave +0.25% here until the table rebuilt
+    # that density (emitters.py, _sphere_pdf); detectable to 0.12%.
+    check_furnace("sphere", 3, replicas=16, spp=256, max_detectable_rel=0.0015)
 
 
 # --- strategy images, determinism, parameters, statistics ----------------------------------
