@@ -94,6 +94,19 @@ def sum_per_group(value, group: mi.UInt32, n_groups: int):
     return total, count
 
 
+def position_in_pixel(pixel: mi.Vector2u, u: mi.Point2f) -> mi.Point2f:
+    """The film position ``pixel + u`` of a pixel sample, ``u`` in [0, 1)^2, kept inside the
+    pixel: in float32 ``pixel + u`` rounds up to ``pixel + 1`` where ``u`` is within half an ulp of
+    1 (u > 1 - 2e-6 at x = 60), and a box filter then puts the sample into the next pixel, which
+    gets two samples in one pass, added by two atomics in either order: same-seed images
+    differed in the last bit (measured, about one render in three at 64x64)."""
+    lower = mi.Vector2f(pixel)
+    upper = lower + 1.0
+    # The largest float below pixel + 1 (positive, so one less in the bit pattern).
+    last = dr.reinterpret_array(mi.Vector2f, dr.reinterpret_array(mi.Vector2u, upper) - 1)
+    return mi.Point2f(dr.minimum(lower + u, last))
+
+
 def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f,
                 wo_local: mi.Vector3f, active: mi.Bool) -> mi.Float:
     """Solid-angle density of sampling ``si.wi`` when arriving from ``wo_local`` (MITSUBA_NOTES)."""
@@ -750,7 +763,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         ctx_light = mi.BSDFContext(mi.TransportMode.Importance)
         idx = dr.arange(mi.UInt32, n)
         pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(offset_x, offset_y)
-        pos = mi.Vector2f(pixel) + sampler.next_2d()
+        pos = position_in_pixel(pixel, sampler.next_2d())
         ray, ray_weight = sensor.sample_ray(
             time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), sampler.next_2d())
         wavelengths = ray.wavelengths

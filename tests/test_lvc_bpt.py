@@ -190,6 +190,39 @@ def test_strategy_images_add_up(box_scene):
     np.testing.assert_allclose(plain, image, rtol=1e-5, atol=1e-6)
 
 
+def test_pixel_sample_positions_stay_in_their_pixel():
+    """``pixel + u`` rounds up to the next pixel in float32 for ``u`` within half an ulp of 1;
+    the sample would go to its neighbour (two samples there in one pass, added by atomics in
+    either order, so same-seed images differed in the last bit)."""
+    from bsblc_mi.lvc_bpt import position_in_pixel
+    x = dr.arange(mi.UInt32, 8192)
+    pixel = mi.Vector2u(x, 8191 - x)
+    below_one = float(np.nextafter(np.float32(1), np.float32(0)))  # largest u in [0, 1)
+    for u in (0.0, 0.5, 1.0 - 2.0 ** -20, below_one):
+        pos = np.asarray(position_in_pixel(pixel, mi.Point2f(u, u)))
+        np.testing.assert_array_equal(np.floor(pos), np.asarray(pixel, dtype=np.float64))
+        np.testing.assert_allclose(pos - np.asarray(pixel), u, atol=1e-3)
+    # the unclamped sum leaves the pixel for most of these coordinates
+    raw = np.asarray(mi.Vector2f(pixel) + below_one)
+    assert np.mean(np.floor(raw) != np.asarray(pixel)) > 0.9
+
+
+def test_same_seed_images_are_bit_identical_across_many_renders():
+    """Eight same-seed renders of a scene and seed where a pixel sample of the second pass
+    lies within half an ulp of its pixel's upper edge (the case above): every strategy image
+    is bit-identical (before the fix, about one render in three differed in one pixel)."""
+    scene = mi.load_file(os.path.join(SCENES, "cornell_box.xml"), res=64)
+    integ = load_integrator("lvc_bpt", max_depth=5, strategy_images=True)
+    first = None
+    for _ in range(8):
+        mi.render(scene, integrator=integ, spp=2, seed=3)
+        images = {k: np.asarray(v) for k, v in integ.strategy_images.items()}
+        if first is None:
+            first = images
+        for key, image in images.items():
+            np.testing.assert_array_equal(image, first[key], err_msg=key)
+
+
 def test_same_seed_same_image(box_scene):
     integ = load_integrator("lvc_bpt", max_depth=DEPTH)
     a = np.asarray(mi.render(box_scene, integrator=integ, spp=2, seed=5))
