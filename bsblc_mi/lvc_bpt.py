@@ -315,12 +315,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         n_pixels = width * height
         table = EmitterTable(scene)
         self._ray_floor = offset_floor(scene)
-        if mi.is_spectral:
-            # Traced: Dr.Jit 1.5's replays of the eye kernel in spectral variants gave one of two
-            # images (NEE, connections), 1 ulp apart, from run to run (measured), which breaks
-            # bit-identical seeds.
-            self._frozen_for = None
-        elif (self._frozen_for is None or self._frozen_for[0] != id(scene)
+        if (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
             # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
             # tracing them again in Python. One pair of frozen functions per scene and sensor;

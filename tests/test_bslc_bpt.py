@@ -217,8 +217,6 @@ def test_same_seed_same_image(glossy, backend):
 def test_frozen_eye_kernel_matches_traced(glossy):
     """The frozen eye kernel (dr.freeze) takes the technique's arrays as state: with the
     automatic c, which changes every pass, its replays give the bits of traced kernels."""
-    if mi.is_spectral:
-        pytest.skip("the kernels are traced in spectral variants (lvc_bpt.render)")
     scene = glossy(0.01)
     integ = mi.load_dict({"type": "bslc_bpt"})
     a = np.asarray(mi.render(scene, integrator=integ, seed=4, spp=4))

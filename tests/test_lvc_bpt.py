@@ -249,8 +249,6 @@ def test_frozen_kernels_match_traced_kernels():
     its size, which differs from pass to pass): bit-identical to tracing them every pass, also
     for a second scene (and a crop window) rendered by the same integrator, and recorded once
     per scene and input layout, not once per pass."""
-    if mi.is_spectral:
-        pytest.skip("the kernels are traced in spectral variants (lvc_bpt.render)")
     box = mi.cornell_box()
     box["sensor"]["film"].update({"width": 24, "height": 20, "crop_offset_x": 3,
                                   "crop_offset_y": 5, "crop_width": 15, "crop_height": 11,
