@@ -58,6 +58,7 @@ class EmitterTable:
         sphere_center = [[0.0] * size for _ in range(3)]
         sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
+        textured = [0] * size            # 1: an area light with spatially varying radiance
         bsphere = scene.bbox().bounding_sphere()
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
@@ -73,7 +74,18 @@ class EmitterTable:
                 # A zero-area light emits nothing: zero densities make its paths inactive.
                 inv_area[i] = 1.0 / area if area > 0 else 0.0
                 shape = e.get_shape()
-                if shape.shape_type() == int(mi.ShapeType.Sphere):
+                # A textured light samples its points by the texture (also for NEE, where
+                # Mitsuba's pdf_direction agrees with it), not by the shape.
+                textured[i] = int(mi.has_flag(e.flags(), mi.EmitterFlags.SpatiallyVarying))
+                if textured[i] and not shape.is_mesh():
+                    # Mitsuba 3.9's densities of a textured light on these shapes disagree with
+                    # its own sampler (cylinder by up to 3x, sphere NaN; a disk's aborts Dr.Jit).
+                    raise UnsupportedEmitterError(
+                        f"an area light with a textured (spatially varying) radiance on a "
+                        f"'{shape.class_name()}' shape is not supported: Mitsuba's densities for "
+                        "it disagree with its sampler; use a mesh ('rectangle', 'cube', 'obj', "
+                        "'ply', ...) for a textured light, or a uniform radiance")
+                if shape.shape_type() == int(mi.ShapeType.Sphere) and not textured[i]:
                     center, radius, outside2 = self._sphere(shape)
                     for k in range(3):
                         sphere_center[k][i] = center[k]
@@ -93,6 +105,8 @@ class EmitterTable:
         self.sphere_radius = mi.Float(sphere_radius)
         self.sphere_outside2 = mi.Float(sphere_outside2)
         self.has_sphere = any(r > 0 for r in sphere_radius)
+        self.textured = mi.UInt32(textured)
+        self.has_textured = any(textured)
         self.has_area = AREA in kind
         self.has_infinite = any(k in (DIRECTIONAL, ENVIRONMENT) for k in kind)
         self.environment = scene.environment()
@@ -100,7 +114,7 @@ class EmitterTable:
     def arrays(self) -> tuple:
         """The table's arrays (the implicit inputs of a frozen kernel that reads it)."""
         return (self.kind, self.inv_area, self.cone_pdf, self.pick_pmf, self.sphere_center,
-                self.sphere_radius, self.sphere_outside2)
+                self.sphere_radius, self.sphere_outside2, self.textured)
 
     @staticmethod
     def _sphere(shape: mi.Shape) -> tuple:
@@ -134,14 +148,25 @@ class EmitterTable:
                 dr.gather(mi.Float, self.pick_pmf, idx, active))
 
     def emission_pdf_w(self, emitter: mi.EmitterPtr, it_on_light: mi.Interaction3f,
-                       d_out: mi.Vector3f, cos_light: mi.Float, active: mi.Bool) -> mi.Float:
+                       d_out: mi.Vector3f, cos_light: mi.Float, active: mi.Bool,
+                       light_point=None) -> mi.Float:
         """Density of emitting direction ``d_out`` (world, leaving the light) from the light point,
         position times direction density, pick probability included.
 
         ``it_on_light`` is only used by environment maps (the direction density of their warp);
-        ``cos_light`` is the cosine at an area light's surface.
+        ``cos_light`` is the cosine at an area light's surface; ``light_point`` (anything with
+        ``p``, ``n``, ``uv`` of the point on an area light) is needed where the scene has a
+        textured area light (``has_textured``).
         """
         kind, inv_area, cone_pdf, pick = self.lookup(emitter, active)
+        if self.has_textured:
+            if light_point is None:
+                raise ValueError("emission_pdf_w: a textured area light needs the light point")
+            idx = dr.reinterpret_array(mi.UInt32, emitter)
+            textured = active & (kind == AREA) & (
+                dr.gather(mi.UInt32, self.textured, idx, active & (kind == AREA)) != 0)
+            inv_area = dr.select(textured, self._textured_area_pdf(emitter, light_point, textured),
+                                 inv_area)
         pdf = dr.select(kind == AREA, inv_area * dr.abs(cos_light) * dr.inv_pi, 0.0)
         pdf = dr.select(kind == POINT, 1.0 / (4.0 * dr.pi), pdf)
         pdf = dr.select(kind == SPOT, cone_pdf, pdf)
@@ -150,6 +175,20 @@ class EmitterTable:
             pdf = dr.select(kind == ENVIRONMENT,
                             inv_area * self.env_direction_pdf(it_on_light, -d_out, active), pdf)
         return pick * pdf
+
+    @staticmethod
+    def _textured_area_pdf(emitter: mi.EmitterPtr, point, active: mi.Bool) -> mi.Float:
+        """Area density with which a textured area light samples ``point`` (by its texture).
+        Mitsuba 3.9 does not implement an area light's ``pdf_position``; its ``pdf_direction``
+        for textured radiance is that area density times ``dist^2 / |cos|``, so it is asked
+        from a receiver one unit along the light's normal (distance 1, cosine 1)."""
+        n = dr.width(point.p)
+        it = dr.zeros(mi.Interaction3f, n)
+        it.p = point.p + point.n
+        ds = dr.zeros(mi.DirectionSample3f, n)
+        ds.p, ds.n, ds.uv = mi.Point3f(point.p), mi.Normal3f(point.n), mi.Point2f(point.uv)
+        ds.d, ds.dist, ds.emitter = -mi.Vector3f(point.n), 1.0, emitter
+        return emitter.pdf_direction(it, ds, active)
 
     def env_direction_pdf(self, it: mi.Interaction3f, d_to_light: mi.Vector3f,
                           active: mi.Bool) -> mi.Float:

@@ -136,14 +136,28 @@ def _frozen_method(owner, name: str):
     frozen = dr.freeze(kernel, state_fn=lambda *args: ref()._kernel_state(*args))
 
     def call(*args):
+        if call.traced:
+            return kernel(*args)
         enabled = gc.isenabled()
         gc.disable()
         try:
             return frozen(*args)
+        except RuntimeError as error:
+            # Dr.Jit 1.5 cannot record some scenes (a textured area light: "virtual function
+            # call involving variable ... no such object instance was found"): trace this
+            # kernel every pass instead, which gives the same images.
+            if "recording a frozen function" not in str(error):
+                raise
+            call.traced = True
+            mi.Log(mi.LogLevel.Warn, f"{ref().name}: Dr.Jit could not record the '{name}' "
+                   "kernel of this scene; it is traced every pass instead (same images, "
+                   "slower passes)")
+            return kernel(*args)
         finally:
             if enabled:
                 gc.enable()
     call.frozen = frozen  # n_recordings etc.
+    call.traced = False
     return call
 
 
@@ -503,7 +517,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         it_light = light_point_interaction(ray, ~is_finite)
         it_light.p = light_p
         cos_light = dr.select(is_area, dr.abs(dr.dot(ps_light.n, ray.d)), 1.0)
-        emission_pdf_w = table.emission_pdf_w(emitter, it_light, ray.d, cos_light, True)
+        emission_pdf_w = table.emission_pdf_w(emitter, it_light, ray.d, cos_light, True, ps_light)
         beta = mi.Spectrum(ray_weight) / pick
         if dr.hint(mi.is_spectral, mode="scalar"):
             # sample_ray's weight belongs to the emitter's own wavelength sample (and holds its
@@ -531,6 +545,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             first = active & (depth == 1)
             ds = dr.zeros(mi.DirectionSample3f, dr.width(ray.o))
             ds.p, ds.n, ds.d, ds.dist = light_p, ps_light.n, -ray.d, dr.sqrt(dist2)
+            ds.uv = ps_light.uv  # a textured light's NEE density depends on the point's uv
             ds.emitter, ds.delta = emitter, is_delta
             direct_pdf = table.direct_pdf(scene, si, ds, first)
             # area light: NEE solid angle -> area density of y0; delta lights: the pick pmf.
@@ -814,7 +829,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             ds_hit.emitter = emitter
             direct_pdf = table.direct_pdf(scene, prev, ds_hit, hit_emitter & (depth > 1))
             direct_pdf = dr.select(valid, direct_pdf * cos_hit / dr.square(si.t), direct_pdf)
-            emission_pdf_w = table.emission_pdf_w(emitter, si, -ray.d, cos_hit, hit_emitter)
+            emission_pdf_w = table.emission_pdf_w(emitter, si, -ray.d, cos_hit, hit_emitter, si)
             w_camera = self.h(direct_pdf) * dVCM + self.h(emission_pdf_w) * dVC
             w_direct = 0.0 if self.hide_emitters else 1.0
             w_hit = dr.select(depth == 1, w_direct,
@@ -853,7 +868,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             light_is_area = table.lookup(ds.emitter, nee)[0] == AREA
             cos_at_light = dr.select(light_is_area, dr.abs(dr.dot(ds.n, ds.d)), 1.0)
             cos_to_light = dr.abs(dr.dot(si.n, ds.d))
-            emission_pdf_w = table.emission_pdf_w(ds.emitter, si, -ds.d, cos_at_light, nee)
+            emission_pdf_w = table.emission_pdf_w(ds.emitter, si, -ds.d, cos_at_light, nee, ds)
             w_light = dr.select(ds.delta | table.is_delta(ds.emitter, nee), 0.0,
                                 self.h(pdf_fwd / ds.pdf))
             # A delta-position light's NEE density is its pick pmf; in area terms relative to

@@ -250,3 +250,64 @@ def test_scene_without_emitter_is_rejected():
     d = diffuse_box(area_light=False, occluder=False)
     with pytest.raises(ValueError, match="no emitter"):
         EmitterTable(mi.load_dict(d))
+
+
+def _textured_light_scene(shape: str) -> mi.Scene:
+    texels = np.full((8, 8, 3), 0.05, dtype=np.float32)  # in [0, 1]: spectral upsampling
+    texels[:4, :4] = 1.0
+    texels[6:, 2:5] = 0.005
+    return mi.load_dict({"type": "scene", "light": {
+        "type": shape,
+        "to_world": mi.ScalarTransform4f().translate([0, 1, 0]).rotate([1, 0, 0], 90).scale(0.5),
+        "emitter": {"type": "area", "radiance": {"type": "bitmap",
+                                                   "bitmap": mi.Bitmap(texels)}}}})
+
+
+@pytest.mark.parametrize("shape", ["rectangle", "cube"])
+def test_textured_area_light_densities_match_its_sampler(shape):
+    """A textured area light samples its points by the texture: the emission density's
+    position part equals ``sample_position``'s density (which varies 200x over this light in
+    RGB; the uniform 1 / area used before was off by up to 57x), ``sample_ray``'s weight times
+    the density gives back ``Le cos`` at the point, and the NEE density equals
+    ``sample_emitter_direction``'s."""
+    scene = _textured_light_scene(shape)
+    table = EmitterTable(scene)
+    emitter, _ = _single_emitter(scene)
+    assert table.has_textured
+    ptr = dr.full(mi.EmitterPtr, emitter, N)
+    sampler = _samples(3)
+    pos, direction = sampler.next_2d(), sampler.next_2d()
+    ray, weight = emitter.sample_ray(0.0, 0.5, pos, direction)
+    ps, _ = emitter.sample_position(0.0, pos)
+    cos_light = dr.abs(dr.dot(ps.n, ray.d))
+    it = light_point_interaction(ray, mi.Bool(False))
+    pdf = table.emission_pdf_w(ptr, it, ray.d, cos_light, mi.Bool(True), ps)
+    ok = np.asarray((ps.pdf > 0) & (cos_light > 1e-3), dtype=bool)
+    assert ok.mean() > 0.9
+    position = np.asarray(pdf * dr.pi / cos_light, dtype=np.float64)
+    np.testing.assert_allclose(position[ok], np.asarray(ps.pdf, dtype=np.float64)[ok], rtol=1e-4)
+    assert np.max(np.asarray(ps.pdf)[ok]) > 5 * np.min(np.asarray(ps.pdf)[ok])  # textured
+    if not mi.is_spectral:  # spectral: sample_ray's weight has its own wavelengths
+        si = dr.zeros(mi.SurfaceInteraction3f, N)
+        si.p, si.n, si.uv, si.sh_frame = ps.p, ps.n, ps.uv, mi.Frame3f(ps.n)
+        si.wi = si.to_local(ray.d)
+        le = np.asarray(emitter.eval(si) * cos_light, dtype=np.float64)
+        recon = np.asarray(weight * pdf, dtype=np.float64)
+        np.testing.assert_allclose(recon[:, ok], le[:, ok], rtol=5e-3, atol=1e-6)
+    # NEE from receivers around the light, facing it
+    ref = dr.zeros(mi.SurfaceInteraction3f, N)
+    around = mi.warp.square_to_uniform_sphere(sampler.next_2d())
+    ref.p = mi.Point3f(0, 1, 0) + 2.0 * around
+    ref.n = mi.Normal3f(-around)
+    ds, _ = scene.sample_emitter_direction(ref, sampler.next_2d(), False)
+    nee_ok = np.asarray(ds.pdf > 0, dtype=bool)
+    assert nee_ok.mean() > 0.1
+    direct = np.asarray(table.direct_pdf(scene, ref, ds, mi.Bool(True)), dtype=np.float64)
+    np.testing.assert_allclose(direct[nee_ok], np.asarray(ds.pdf, dtype=np.float64)[nee_ok],
+                               rtol=1e-4)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "disk", "cylinder"])
+def test_textured_area_light_on_an_analytic_shape_is_rejected(shape):
+    with pytest.raises(UnsupportedEmitterError, match="textured.*use a mesh"):
+        EmitterTable(_textured_light_scene(shape))

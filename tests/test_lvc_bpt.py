@@ -86,6 +86,38 @@ def test_diffuse_box_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box", hide_emitters=True)
 
 
+def textured_light_box() -> mi.Scene:
+    """The diffuse box lit by an area light with a bitmap radiance (texels 200x apart)."""
+    texels = np.full((8, 8, 3), 0.05, dtype=np.float32)  # in [0, 1]: spectral upsampling
+    texels[:4, :4] = 1.0
+    texels[6:, 2:5] = 0.005
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    scene["light"]["emitter"]["radiance"] = {"type": "bitmap", "bitmap": mi.Bitmap(texels)}
+    return mi.load_dict(scene)
+
+
+def test_textured_light_matches_path():
+    """A textured light's NEE density depends on the light point's uv: the light subpath's
+    first hit asked it for uv (0, 0) (+13% here before the fix); its emission density is the
+    texture's too (emitters.py, _textured_area_pdf)."""
+    compare(textured_light_box(), "path", "textured_light", hide_emitters=True)
+
+
+def test_textured_light_renders_with_kernels_that_cannot_be_frozen():
+    """Dr.Jit 1.5 cannot record the light kernel of a textured light (a virtual call whose
+    object it does not find): that kernel is traced every pass instead, with the same image
+    as with freezing off (the render failed before)."""
+    scene = textured_light_box()
+    integ = load_integrator("lvc_bpt", max_depth=DEPTH)
+    frozen = np.asarray(mi.render(scene, integrator=integ, spp=3, seed=2))
+    assert any(kernel.traced for kernel in integ._frozen.values())
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        traced = np.asarray(mi.render(scene, integrator=load_integrator("lvc_bpt",
+                                                                          max_depth=DEPTH),
+                                      spp=3, seed=2))
+    np.testing.assert_array_equal(frozen, traced)
+
+
 def test_power_heuristic_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box_power", hide_emitters=True, mis="power")
 
