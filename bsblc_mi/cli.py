@@ -46,6 +46,18 @@ class CliError(Exception):
         self.code = code
 
 
+def root_error(error: BaseException) -> BaseException:
+    """The exception that caused ``error`` where ``error`` only wraps it: ``mi.render`` and
+    Dr.Jit re-raise an error from inside a render (an unsupported emitter, ...) as one that says
+    only "(see above)"."""
+    seen = set()
+    while (error.__cause__ is not None and "see above" in str(error)
+           and id(error) not in seen):
+        seen.add(id(error))
+        error = error.__cause__
+    return error
+
+
 def clean_error_message(error: BaseException) -> str:
     """One line from an exception raised by Mitsuba, Dr.Jit or a Python plugin.
 
@@ -402,6 +414,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except Exception as e:  # anything else: still one line unless --debug
         if debug:
             traceback.print_exc()
+        e = root_error(e)
         print(f"bsblc: error: {type(e).__name__}: {clean_error_message(e)} "
               "(run with --debug for the traceback)", file=sys.stderr)
         return EXIT_FAILURE

@@ -111,8 +111,19 @@ def bad_inputs(tmp_path):
     bad_xml.write_text('<scene version="3.0.0"><shape type="sphere"></scene>')
     a_file = tmp_path / "file.txt"
     a_file.write_text("x")
+    # An emitter the integrators reject inside render(), whose error mi.render wraps in one
+    # that says only "(see above)".
+    unsupported = tmp_path / "unsupported.xml"
+    unsupported.write_text(
+        '<scene version="3.0.0"><sensor type="perspective"><film type="hdrfilm">'
+        '<integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>'
+        '<shape type="sphere"><emitter type="area">'
+        '<texture type="checkerboard" name="radiance"/></emitter></shape></scene>')
     out = str(tmp_path / "o.exr")
     return [
+        ("emitter rejected inside render", ["render", str(unsupported), "-o", out, "--spp", "1",
+                                            "--integrator", "lvc_bpt"],
+         "textured (spatially varying) radiance on a 'Sphere' shape is not supported"),
         ("missing scene", ["render", str(tmp_path / "nope.xml"), "-o", out], "not found"),
         ("xml parse error", ["render", str(bad_xml), "-o", out], "Start-end tags mismatch"),
         ("unknown integrator", ["render", CORNELL, "-o", out, "--integrator", "nope_bpt"],
