@@ -175,6 +175,14 @@ def round_down_coarse(n: int) -> int:
     return n >> shift << shift
 
 
+class UnsupportedSensorError(ValueError):
+    """A sensor the bidirectional integrators cannot connect light subpaths to."""
+
+
+#: Sensors whose ``sample_direction`` (light tracing, t = 1) and importance the integrators use.
+SUPPORTED_SENSORS = {"PerspectiveCamera": "perspective", "ThinLensCamera": "thinlens"}
+
+
 class EyePassInputs:
     """The values of a pass that the eye kernel reads, as JIT arrays (a Dr.Jit PyTree), so that
     its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
@@ -322,6 +330,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                evaluate: bool = True):
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
+        if sensor.class_name() not in SUPPORTED_SENSORS:
+            raise UnsupportedSensorError(
+                f"{self.name}: the sensor '{sensor.class_name()}' is not supported: light "
+                "tracing connects cached light vertices to the camera, which needs a camera "
+                f"that can be sampled from a point ({', '.join(SUPPORTED_SENSORS.values())})")
         film = sensor.film()
         if spp == 0:
             spp = sensor.sampler().sample_count()

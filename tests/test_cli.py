@@ -119,8 +119,16 @@ def bad_inputs(tmp_path):
         '<integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>'
         '<shape type="sphere"><emitter type="area">'
         '<texture type="checkerboard" name="radiance"/></emitter></shape></scene>')
+    orthographic = tmp_path / "orthographic.xml"
+    orthographic.write_text(
+        '<scene version="3.0.0"><sensor type="orthographic"><film type="hdrfilm">'
+        '<integer name="width" value="8"/><integer name="height" value="8"/></film></sensor>'
+        '<shape type="rectangle"><emitter type="area"/></shape></scene>')
     out = str(tmp_path / "o.exr")
     return [
+        ("sensor rejected inside render", ["render", str(orthographic), "-o", out, "--spp", "1",
+                                           "--integrator", "lvc_bpt"],
+         "the sensor 'OrthographicCamera' is not supported"),
         ("emitter rejected inside render", ["render", str(unsupported), "-o", out, "--spp", "1",
                                             "--integrator", "lvc_bpt"],
          "textured (spatially varying) radiance on a 'Sphere' shape is not supported"),

@@ -118,6 +118,28 @@ def test_textured_light_renders_with_kernels_that_cannot_be_frozen():
     np.testing.assert_array_equal(frozen, traced)
 
 
+def test_thin_lens_camera_matches_path():
+    """A thin lens (aperture radius 0.2, focused at 3): light tracing samples its aperture."""
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    scene["sensor"].update({"type": "thinlens", "aperture_radius": 0.2, "focus_distance": 3.0})
+    compare(mi.load_dict(scene), "path", "thin_lens", hide_emitters=True)
+
+
+@pytest.mark.parametrize("sensor", [
+    {"type": "orthographic"},
+    {"type": "radiancemeter", "origin": [0, 0, 3.9], "direction": [0, 0, -1]}])
+def test_sensor_without_point_sampling_is_rejected(sensor):
+    from bsblc_mi.lvc_bpt import UnsupportedSensorError
+    scene = diffuse_box(res=8, spp=1)
+    film = scene["sensor"]["film"]
+    if sensor["type"] == "radiancemeter":
+        film = dict(film, width=1, height=1)
+    scene["sensor"] = dict(sensor, film=film)
+    integ = load_integrator("lvc_bpt")
+    with pytest.raises(UnsupportedSensorError, match="is not supported.*perspective, thinlens"):
+        integ.render(mi.load_dict(scene), seed=0, spp=1)
+
+
 def test_power_heuristic_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box_power", hide_emitters=True, mis="power")
 
