@@ -183,6 +183,26 @@ class UnsupportedSensorError(ValueError):
 SUPPORTED_SENSORS = {"PerspectiveCamera": "perspective", "ThinLensCamera": "thinlens"}
 
 
+class UnsupportedSceneError(ValueError):
+    """A scene feature the bidirectional integrators do not simulate (participating media)."""
+
+
+def check_no_media(scene: mi.Scene, sensor: mi.Sensor, name: str) -> None:
+    """Raises ``UnsupportedSceneError`` where the sensor, an emitter or a shape has a medium:
+    the subpaths would pass through it as through vacuum, a silently wrong image."""
+    owners = [("the sensor", sensor.get_medium())]
+    owners += [(f"emitter '{e.id()}'", e.get_medium()) for e in scene.emitters()]
+    for shape in scene.shapes():
+        owners += [(f"shape '{shape.id()}'", shape.interior_medium()),
+                   (f"shape '{shape.id()}'", shape.exterior_medium())]
+    for owner, medium in owners:
+        if medium is not None:
+            raise UnsupportedSceneError(
+                f"{name}: {owner} has a participating medium, which the bidirectional "
+                "integrators do not simulate (they would render it as vacuum); render scenes "
+                "with media with Mitsuba's 'volpath'")
+
+
 class EyePassInputs:
     """The values of a pass that the eye kernel reads, as JIT arrays (a Dr.Jit PyTree), so that
     its frozen form (``dr.freeze``) takes them as inputs: a Python number would be part of the
@@ -335,6 +355,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 f"{self.name}: the sensor '{sensor.class_name()}' is not supported: light "
                 "tracing connects cached light vertices to the camera, which needs a camera "
                 f"that can be sampled from a point ({', '.join(SUPPORTED_SENSORS.values())})")
+        check_no_media(scene, sensor, self.name)
         film = sensor.film()
         if spp == 0:
             spp = sensor.sampler().sample_count()

@@ -140,6 +140,20 @@ def test_sensor_without_point_sampling_is_rejected(sensor):
         integ.render(mi.load_dict(scene), seed=0, spp=1)
 
 
+@pytest.mark.parametrize("where", ["sensor", "shape"])
+def test_scene_with_a_medium_is_rejected(where):
+    from bsblc_mi.lvc_bpt import UnsupportedSceneError
+    scene = diffuse_box(res=8, spp=1)
+    fog = {"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5}
+    if where == "sensor":
+        scene["sensor"]["medium"] = fog
+    else:
+        scene["ball"] = {"type": "sphere", "radius": 0.2, "interior": fog,
+                         "bsdf": {"type": "null"}}
+    with pytest.raises(UnsupportedSceneError, match="participating medium.*volpath"):
+        load_integrator("lvc_bpt").render(mi.load_dict(scene), seed=0, spp=1)
+
+
 def test_power_heuristic_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box_power", hide_emitters=True, mis="power")
 
