@@ -808,8 +808,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         idx = dr.arange(mi.UInt32, n)
         pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(offset_x, offset_y)
         pos = position_in_pixel(pixel, sampler.next_2d())
+        aperture = sampler.next_2d()  # a thin lens's point, found again at the first hit
         ray, ray_weight = sensor.sample_ray(
-            time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), sampler.next_2d())
+            time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), aperture)
         wavelengths = ray.wavelengths
         last_class = self._length_classes - 1
         pick_seed = inputs.seed ^ 0x70696B73  # cache picks (cache_pick)
@@ -846,7 +847,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # pinhole: take the primary hit's area density from the sensor instead, importance
             # times the cosine [MITSUBA_NOTES, camera densities].
             first = valid & (depth == 1)
-            _, importance = sensor.sample_direction(si, mi.Point2f(0.5), first)
+            # The same aperture sample gives the camera ray's own lens point (a pinhole ignores
+            # it; a thin lens's importance at the aperture centre was 0 for some first hits).
+            _, importance = sensor.sample_direction(si, aperture, first)
             camera_pdf_a = importance[0] * cos_hit
             dVCM = dr.select(first, dr.select(camera_pdf_a > 0,
                                               self.h(inputs.light_per_eye / camera_pdf_a), 0.0),

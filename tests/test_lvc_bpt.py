@@ -125,6 +125,27 @@ def test_thin_lens_camera_matches_path():
     compare(mi.load_dict(scene), "path", "thin_lens", hide_emitters=True)
 
 
+def test_thin_lens_aperture_sample_gives_the_camera_rays_lens_point():
+    """The eye pass evaluates the first hit's camera density with the camera ray's own aperture
+    sample (lvc_bpt.eye_subpaths): Mitsuba's thin lens maps it to the same lens point in
+    sample_ray and sample_direction. At the aperture centre instead, the importance differed
+    by up to 4% and was 0 for some first hits (measured)."""
+    cam = mi.load_dict({"type": "thinlens", "aperture_radius": 0.5, "focus_distance": 3.0,
+                        "near_clip": 1e-4,
+                        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 4],
+                                                                   target=[0, 0, 0], up=[0, 1, 0]),
+                        "film": {"type": "hdrfilm", "width": 32, "height": 32}})
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(0, 1000)
+    pos, aperture = sampler.next_2d(), sampler.next_2d()
+    ray, _ = cam.sample_ray(0.0, 0.5, pos, aperture)
+    it = dr.zeros(mi.Interaction3f, 1000)
+    it.p = ray(3.5)
+    ds, importance = cam.sample_direction(it, aperture)
+    assert float(dr.max(dr.norm(ds.p - ray.o))[0]) < 1e-3  # ray.o: near_clip along the ray
+    assert bool(dr.all(importance[0] > 0))
+
+
 @pytest.mark.parametrize("sensor", [
     {"type": "orthographic"},
     {"type": "radiancemeter", "origin": [0, 0, 3.9], "direction": [0, 0, -1]}])
