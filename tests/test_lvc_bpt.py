@@ -175,6 +175,31 @@ def test_scene_with_a_medium_is_rejected(where):
         load_integrator("lvc_bpt").render(mi.load_dict(scene), seed=0, spp=1)
 
 
+def _frame_perturbing_bsdfs():
+    white = {"type": "diffuse"}
+    height = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 1), 0.5, np.float32)),
+              "raw": True}
+    normals = {"type": "bitmap", "bitmap": mi.Bitmap(np.full((4, 4, 3), 0.5, np.float32)),
+               "raw": True}
+    bump = {"type": "bumpmap", "arbitrary": height, "bsdf": white}
+    normal = {"type": "normalmap", "normalmap": normals, "bsdf": white}
+    return {"bumpmap": bump, "normalmap": normal,
+            "twosided bumpmap": {"type": "twosided", "bsdf": bump},
+            "blend with a normal map": {"type": "blendbsdf", "weight": 0.5,
+                                        "bsdf_0": white, "bsdf_1": normal}}
+
+
+@pytest.mark.parametrize("case", list(_frame_perturbing_bsdfs()))
+def test_bump_and_normal_maps_are_rejected(case):
+    """They perturb the shading frame with the uv derivatives, which cached light vertices do
+    not keep (a bump-mapped box rendered 25% too dark against path before this check)."""
+    from bsblc_mi.lvc_bpt import UnsupportedBSDFError
+    scene = diffuse_box(res=8, spp=1)
+    scene["floor"]["bsdf"] = _frame_perturbing_bsdfs()[case]
+    with pytest.raises(UnsupportedBSDFError, match="bump or normal map.*'path'"):
+        load_integrator("lvc_bpt").render(mi.load_dict(scene), seed=0, spp=1)
+
+
 def test_power_heuristic_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box_power", hide_emitters=True, mis="power")
 
