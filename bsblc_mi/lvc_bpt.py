@@ -40,6 +40,7 @@ from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
 from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
 from .search import group_starts
+from .support import check_scene
 from .vertex_cache import LightVertices, VertexCache, bytes_per_vertex
 
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
@@ -173,72 +174,6 @@ def round_down_coarse(n: int) -> int:
     """``n`` rounded down to 4 significant bits (see ``round_up_coarse``)."""
     shift = max(n.bit_length() - 4, 0)
     return n >> shift << shift
-
-
-class UnsupportedSensorError(ValueError):
-    """A sensor the bidirectional integrators cannot connect light subpaths to."""
-
-
-#: Sensors whose ``sample_direction`` (light tracing, t = 1) and importance the integrators use.
-SUPPORTED_SENSORS = {"PerspectiveCamera": "perspective", "ThinLensCamera": "thinlens"}
-
-
-def _named(obj, kind: str) -> str:
-    """``kind 'id'``, or ``a Class kind`` for an object without an id (one made by a dict)."""
-    return f"{kind} '{obj.id()}'" if obj.id() else f"a {obj.class_name()} {kind}"
-
-
-class UnsupportedSceneError(ValueError):
-    """A scene feature the bidirectional integrators do not simulate (participating media)."""
-
-
-def check_no_media(scene: mi.Scene, sensor: mi.Sensor, name: str) -> None:
-    """Raises ``UnsupportedSceneError`` where the sensor, an emitter or a shape has a medium:
-    the subpaths would pass through it as through vacuum, a silently wrong image."""
-    owners = [("the sensor", sensor.get_medium())]
-    owners += [(_named(e, "emitter"), e.get_medium()) for e in scene.emitters()]
-    for shape in scene.shapes():
-        owners += [(_named(shape, "shape"), shape.interior_medium()),
-                   (_named(shape, "shape"), shape.exterior_medium())]
-    for owner, medium in owners:
-        if medium is not None:
-            raise UnsupportedSceneError(
-                f"{name}: {owner} has a participating medium, which the bidirectional "
-                "integrators do not simulate (they would render it as vacuum); render scenes "
-                "with media with Mitsuba's 'volpath'")
-
-
-class UnsupportedBSDFError(ValueError):
-    """A BSDF the bidirectional integrators cannot evaluate at cached light vertices."""
-
-
-def _perturbs_frame(bsdf: mi.BSDF) -> bool:
-    """Whether ``bsdf`` is, or wraps, a bump or normal map (Mitsuba's ``bumpmap`` has a
-    ``scale`` of its own; ``normalmap`` only its child ``normalmap``)."""
-    if bsdf.class_name() in ("BumpMap", "NormalMap"):
-        return True
-    params = mi.traverse(bsdf)
-    return any(params.properties[key][2].class_name() == "BumpMap"
-               or "normalmap" in key.split(".")[:-1] for key in params.keys())
-
-
-def check_bsdfs(scene: mi.Scene, name: str) -> None:
-    """Raises ``UnsupportedBSDFError`` for bump and normal maps: they perturb the shading frame
-    with the surface's uv derivatives (``dp_du``, ``dp_dv``), which the light vertex cache
-    does not store, so connections and light tracing would evaluate them wrongly at cached
-    vertices (-25% against ``path`` on a bump-mapped box, measured)."""
-    seen = set()
-    for shape in scene.shapes():
-        bsdf = shape.bsdf()
-        if bsdf is None or id(bsdf) in seen:
-            continue
-        seen.add(id(bsdf))
-        if _perturbs_frame(bsdf):
-            raise UnsupportedBSDFError(
-                f"{name}: {_named(bsdf, 'BSDF')} of {_named(shape, 'shape')} is or contains a "
-                "bump or normal map, which the bidirectional integrators do not support (the "
-                "light vertex cache does not store the uv derivatives they need); remove it or "
-                "render the scene with 'path'")
 
 
 class EyePassInputs:
@@ -388,13 +323,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                evaluate: bool = True):
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
-        if sensor.class_name() not in SUPPORTED_SENSORS:
-            raise UnsupportedSensorError(
-                f"{self.name}: the sensor '{sensor.class_name()}' is not supported: light "
-                "tracing connects cached light vertices to the camera, which needs a camera "
-                f"that can be sampled from a point ({', '.join(SUPPORTED_SENSORS.values())})")
-        check_no_media(scene, sensor, self.name)
-        check_bsdfs(scene, self.name)
         film = sensor.film()
         if spp == 0:
             spp = sensor.sampler().sample_count()
@@ -404,6 +332,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._ray_floor = offset_floor(scene)
         if (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
+            check_scene(scene, sensor, self.name)  # once per scene and sensor, as the recording
             # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
             # tracing them again in Python. One pair of frozen functions per scene and sensor;
             # Dr.Jit records again where an input's layout or a Python value changes. The

@@ -150,7 +150,7 @@ def test_thin_lens_aperture_sample_gives_the_camera_rays_lens_point():
     {"type": "orthographic"},
     {"type": "radiancemeter", "origin": [0, 0, 3.9], "direction": [0, 0, -1]}])
 def test_sensor_without_point_sampling_is_rejected(sensor):
-    from bsblc_mi.lvc_bpt import UnsupportedSensorError
+    from bsblc_mi.support import UnsupportedSensorError
     scene = diffuse_box(res=8, spp=1)
     film = scene["sensor"]["film"]
     if sensor["type"] == "radiancemeter":
@@ -163,7 +163,7 @@ def test_sensor_without_point_sampling_is_rejected(sensor):
 
 @pytest.mark.parametrize("where", ["sensor", "shape"])
 def test_scene_with_a_medium_is_rejected(where):
-    from bsblc_mi.lvc_bpt import UnsupportedSceneError
+    from bsblc_mi.support import UnsupportedSceneError
     scene = diffuse_box(res=8, spp=1)
     fog = {"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5}
     if where == "sensor":
@@ -193,7 +193,7 @@ def _frame_perturbing_bsdfs():
 def test_bump_and_normal_maps_are_rejected(case):
     """They perturb the shading frame with the uv derivatives, which cached light vertices do
     not keep (a bump-mapped box rendered 25% too dark against path before this check)."""
-    from bsblc_mi.lvc_bpt import UnsupportedBSDFError
+    from bsblc_mi.support import UnsupportedBSDFError
     scene = diffuse_box(res=8, spp=1)
     scene["floor"]["bsdf"] = _frame_perturbing_bsdfs()[case]
     with pytest.raises(UnsupportedBSDFError, match="bump or normal map.*'path'"):
