@@ -18,7 +18,6 @@ from . import light_bvh as _bvh
 from .bslc import LOBES, BSLCTechnique
 from .lobe import EyeLobe
 from .lvc_bpt import STRATEGIES, LVCBPTIntegrator, sum_per_group
-from .vertex_cache import LightVertices
 
 BACKENDS = ("drjit", "native", "auto")
 
@@ -180,7 +179,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         if m == 0 or size == 0:
             return
         t0 = _time.perf_counter()
-        z_rec = dr.gather(LightVertices, eye_records, lanes)
+        z_rec = dr.gather(type(eye_records), eye_records, lanes)
         alpha = dr.gather(mi.Float, eye_alpha, lanes)
         z = z_rec.interaction(wavelengths, time)
         lobes = tech.make_lobe(z, z.to_world(z.wi), alpha)
@@ -195,7 +194,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
             self.adapt_c(0, m)
             return
         # Exact acceptance and contribution, one kernel for both backends.
-        zc = dr.gather(LightVertices, z_rec, cand.eye)
+        zc = dr.gather(type(z_rec), z_rec, cand.eye)
         z_si = zc.interaction(wavelengths, time)
         lobe_c = dr.gather(EyeLobe, lobes, cand.eye)
         y = cache.vertices.gather(cand.light)

@@ -40,8 +40,9 @@ from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
 from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
 from .search import group_starts
-from .support import check_scene
-from .vertex_cache import LightVertices, VertexCache, bytes_per_vertex
+from .support import check_scene, non_reciprocal_warnings, vertex_layout
+from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
+                           bytes_per_vertex)
 
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
 STRATEGIES = ("emitter_hit", "nee", "connection", "light_tracing")
@@ -61,20 +62,46 @@ def _read_int(props: mi.Properties, key: str, default: int, lo: int) -> int:
     return value
 
 
-def shading_correction(si: mi.SurfaceInteraction3f, wo_world: mi.Vector3f) -> mi.Float:
-    """Adjoint shading-normal factor for importance transport [Veach 1997, 5.3], 0 for light leaks.
-
-    ``|cos_sh(wi) n_g.wo| / |cos_sh(wo) n_g.wi|``, both directions in world space; it is 0 when
-    ``wi`` or ``wo`` lies on different sides of the geometric and the shading surface.
-    """
+def geometric_ratio(si: mi.SurfaceInteraction3f, wo_world: mi.Vector3f) -> mi.Float:
+    """``|n_g.wo| / |n_g.wi|`` of importance transport from ``si.wi`` toward ``wo_world``, 0 for
+    light leaks: where ``wi`` or ``wo`` lies on different sides of the geometric and the (stored)
+    shading surface."""
     wi_world = si.to_world(si.wi)
     wo_local = si.to_local(wo_world)
     ng_wi = dr.dot(si.n, wi_world)
     ng_wo = dr.dot(si.n, wo_world)
     consistent = (ng_wi * si.wi.z > 0) & (ng_wo * wo_local.z > 0)
-    num = dr.abs(si.wi.z * ng_wo)
-    den = dr.abs(wo_local.z * ng_wi)
-    return dr.select(consistent & (den > 0), num / den, 0.0)
+    return dr.select(consistent & (ng_wi != 0), dr.abs(ng_wo / ng_wi), 0.0)
+
+
+def adjoint_eval(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, wo_local: mi.Vector3f,
+                 wo_world: mi.Vector3f, active: mi.Bool):
+    """Importance transport's ``f cos`` at ``si`` from ``si.wi`` toward ``wo``, and the density of
+    sampling ``si.wi`` from ``wo`` (the reverse density; MITSUBA_NOTES).
+
+    The adjoint BSDF with shading normals [Veach 1997, 5.3]: ``f(wo -> wi) |n_s.wi| |n_g.wo| /
+    |n_g.wi|``, i.e. the radiance-mode BSDF of the reversed pair (what an eye subpath sees, with
+    its shading cosine) times ``geometric_ratio``. It needs no shading normal of its own, so it
+    is exact also where Mitsuba perturbs the frame inside the BSDF (``bumpmap``, ``normalmap``):
+    an importance-mode value corrected with ``si.sh_frame`` was +7% off on a bump-mapped box."""
+    si_rev = mi.SurfaceInteraction3f(si)
+    si_rev.wi = wo_local
+    value, pdf_rev = bsdf.eval_pdf(mi.BSDFContext(mi.TransportMode.Radiance), si_rev, si.wi,
+                                   active)
+    return value * geometric_ratio(si, wo_world), pdf_rev
+
+
+def delta_adjoint_factor(si: mi.SurfaceInteraction3f, bs: mi.BSDFSample3f,
+                         wo_world: mi.Vector3f) -> mi.Float:
+    """The factor that turns a delta lobe's importance-mode sample weight into the adjoint's
+    [Veach 1997, 5.3]: ``|n_s.wi| |n_g.wo| / (|n_s.wo| |n_g.wi|)`` with the lobe's own normal
+    ``n_s``, which a bump or normal map perturbs. A mirror reflection or a pass-through
+    (``eta = 1``) has ``|n_s.wi| = |n_s.wo|``; a refraction's normal is the generalized half
+    vector ``wi + eta wo`` [Walter et al. 2007, eq. 16]."""
+    refracted = mi.has_flag(bs.sampled_type, mi.BSDFFlags.DeltaTransmission) & (bs.eta != 1.0)
+    h = si.wi + bs.eta * bs.wo
+    cos_ratio = dr.select(refracted, dr.abs(dr.dot(h, si.wi)) / dr.abs(dr.dot(h, bs.wo)), 1.0)
+    return dr.select(dr.isfinite(cos_ratio), cos_ratio, 0.0) * geometric_ratio(si, wo_world)
 
 
 @dr.syntax
@@ -272,6 +299,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
         self._frozen = {}  # kernel name -> its dr.freeze form (render) ...
         self._frozen_for = None  # ... for this (scene id, sensor, emitter table)
+        self._layout = LightVertices  # the cache's record type for the scene (vertex_layout)
 
     # --- description -------------------------------------------------------------------------
     def params(self) -> dict:
@@ -333,6 +361,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
             check_scene(scene, sensor, self.name)  # once per scene and sensor, as the recording
+            self._layout = vertex_layout(scene)
+            for message in non_reciprocal_warnings(scene, self.name):
+                mi.Log(mi.LogLevel.Warn, message)
             # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
             # tracing them again in Python. One pair of frozen functions per scene and sensor;
             # Dr.Jit records again where an input's layout or a Python value changes. The
@@ -355,7 +386,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         for b in list(eye_blocks.values()) + [splat_block]:
             b.clear()
         stats = {"passes": spp, "light_paths_per_pass": n_pixels * self.light_paths,
-                 "cache_vertices": 0, "bytes_per_cached_vertex": bytes_per_vertex(),
+                 "cache_vertices": 0, "bytes_per_cached_vertex": bytes_per_vertex(self._layout),
                  "nonfinite_samples": 0, "cache_retraces": 0}
         # Non-finite samples discarded, counted on the device (discard_nonfinite).
         self._nonfinite = dr.zeros(mi.UInt32, 1)
@@ -436,7 +467,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # kept sorted) and the order, and the sort's temporaries (about 16 bytes).
         key_bytes = 8 if self._order_key_type(wanted) is mi.UInt64 else 4
         bytes_per_path = (1.25 * max(self._cache_guess, 1e-3)
-                          * (bytes_per_vertex() + 2 * key_bytes + 4 + 16))
+                          * (bytes_per_vertex(self._layout) + 2 * key_bytes + 4 + 16))
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
         cap = round_down_coarse(cap)
         if cap < wanted:
@@ -461,7 +492,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         the BSLC technique's settings), passed to them so that a frozen kernel records again
         where one of them changes instead of replaying a stale recording."""
         tech = self.technique
-        return (self._ray_floor, self.max_depth, self.rr_depth, self.hide_emitters,
+        return (self._ray_floor, self._layout.__name__, self.max_depth, self.rr_depth,
+                self.hide_emitters,
                 self.mis_kind, self.debug_technique,
                 tech and (tech.lobe_kind, tech.alpha_max))
 
@@ -483,7 +515,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             scene, table, int(capacity), int(n_light),
             dr.opaque(mi.UInt32, pass_seed ^ 0x6C69676B),  # a stream apart from the eye pass
             wavelengths, float(time), self._recording_key())
-        return VertexCache(capacity, buffers)
+        return VertexCache(capacity, buffers, layout=self._layout)
 
     @dr.syntax
     def light_subpaths(self, scene, table, capacity, n_light, seed, wavelengths, time, key):
@@ -493,7 +525,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # Order keys (length class, light path): the cache is read in that order, so that the
         # vertices a depth limit allows are a prefix of it (connectable_counts).
         classes, key_type = self._length_classes, self._order_key_type(n_light)
-        cache = VertexCache(capacity, key_type=key_type)
+        cache = VertexCache(capacity, key_type=key_type, layout=self._layout)
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(seed, n_light)
         ctx = mi.BSDFContext(mi.TransportMode.Importance)
@@ -563,7 +595,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             flags = bsdf.flags()
             storable = active & mi.has_flag(flags, mi.BSDFFlags.Smooth) & (depth <= max_light_len)
             order_key = key_type(dr.minimum(depth, classes) - 1) * n_light + key_type(lane)
-            cache.append(LightVertices.from_interaction(si, beta, depth, dVCM, dVC, si.t),
+            cache.append(self._layout.from_interaction(si, beta, depth, dVCM, dVC, si.t),
                          storable, order_key)
 
             # --- continue: sample the BSDF in importance mode
@@ -600,7 +632,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 rr_scale=1.0):
         """Samples the next direction of a subpath and updates its throughput, its MIS sums
         [ALGORITHM.md 2, after sampling] and Russian roulette [as in Mitsuba's path] on
-        ``beta * rr_scale``. ``adjoint``: a light subpath (shading-normal correction of
+        ``beta * rr_scale``. ``adjoint``: a light subpath (the adjoint BSDF of
         importance transport).
 
         Returns (bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active)."""
@@ -608,15 +640,28 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                       active)
         wo_world = si.to_world(bs.wo)
         is_delta_lobe = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        pdf_rev = dr.select(is_delta_lobe, 0.0,
-                            reverse_pdf(bsdf, ctx, si, bs.wo, active & ~is_delta_lobe))
+        smooth = active & ~is_delta_lobe
+        if adjoint and self._layout is LightVerticesWithDerivatives:
+            # Bump or normal maps: the adjoint's value (adjoint_eval) over the density.
+            value, pdf_rev = adjoint_eval(bsdf, si, bs.wo, wo_world, smooth)
+            smooth_weight = dr.select(bs.pdf > 0, value / bs.pdf, 0.0)
+        else:
+            pdf_rev = reverse_pdf(bsdf, ctx, si, bs.wo, smooth)
+            # Where the BSDF's shading normal is si's, the same without a second BSDF call
+            # (0.3 to 0.5 ms of a 5.5 ms light kernel): Veach's correction of the
+            # importance-mode weight (tests: test_adjoint_is_the_importance_mode_value_...).
+            smooth_weight = dr.select(bs.wo.z != 0, bsdf_weight * dr.abs(si.wi.z / bs.wo.z),
+                                      0.0) * geometric_ratio(si, wo_world)
+        if adjoint:
+            bsdf_weight = dr.select(is_delta_lobe,
+                                    bsdf_weight * delta_adjoint_factor(si, bs, wo_world),
+                                    smooth_weight)
+        pdf_rev = dr.select(is_delta_lobe, 0.0, pdf_rev)
         cos_out = dr.abs(dr.dot(si.n, wo_world))
         dVC = dr.select(is_delta_lobe, dVC * self.h(cos_out),
                         self.h(cos_out / bs.pdf) * (dVC * self.h(pdf_rev) + dVCM))
         dVCM = dr.select(is_delta_lobe, 0.0, self.h(dr.rcp(bs.pdf)))
         beta = beta * bsdf_weight
-        if adjoint:
-            beta *= shading_correction(si, wo_world)
         active = active & (bs.pdf > 0) & dr.any(beta != 0)
         q = dr.minimum(dr.max(beta) * rr_scale * dr.square(bs.eta), 0.95)
         rr = active & (depth >= self.rr_depth)
@@ -633,15 +678,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             return
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(pass_seed ^ 0x63616D65, size)
-        ctx = mi.BSDFContext(mi.TransportMode.Importance)
         v = cache.vertices.gather(dr.arange(mi.UInt32, size))
         si = v.interaction(wavelengths, time)
         ds, importance = sensor.sample_direction(si, sampler.next_2d())
         active = (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
         wo = si.to_local(ds.d)
         bsdf = si.bsdf()
-        f = bsdf.eval(ctx, si, wo, active) * shading_correction(si, ds.d)
-        pdf_rev = reverse_pdf(bsdf, ctx, si, wo, active)
+        f, pdf_rev = adjoint_eval(bsdf, si, wo, ds.d, active)
         # Film density of this direction per unit area at the light vertex: importance carries
         # 1 / dist^2, so (W dist^2) cos / dist^2 = W cos [MITSUBA_NOTES, camera densities].
         camera_pdf_a = importance[0] * dr.abs(dr.dot(si.n, ds.d))
@@ -800,7 +843,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             from_eligible = mi.Bool(False)       # the ray left an eligible vertex
             z_lobe = dr.zeros(EyeLobe, n)        # ... whose lobe this is
             g_prev = mi.Spectrum(0.0)            # ... and its glossy f cos toward the ray
-            eye_records = dr.zeros(LightVertices, n)   # eligible vertices, one slot per lane
+            eye_records = dr.zeros(self._layout, n)    # eligible vertices, one slot per lane
             eye_alpha = dr.zeros(mi.Float, n)
             eye_ok = dr.zeros(mi.Bool, n)
         else:
@@ -857,7 +900,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 chain &= ~non_delta
                 lobe_here = technique.make_lobe(si, si.to_world(si.wi), alpha)
                 dr.scatter(eye_records,
-                           LightVertices.from_interaction(si, beta, depth, dVCM, dVC, 0.0), idx, at_z)
+                           self._layout.from_interaction(si, beta, depth, dVCM, dVC, 0.0), idx,
+                           at_z)
                 dr.scatter(eye_alpha, alpha, idx, at_z)
                 dr.scatter(eye_ok, True, idx, at_z)
 
@@ -948,9 +992,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         pdf_z_rev = reverse_pdf(bsdf_z, ctx, z, wo_z, active)
         bsdf_y = y_si.bsdf()
         wo_y = y_si.to_local(-direction)
-        f_y, pdf_y_fwd = bsdf_y.eval_pdf(ctx_light, y_si, wo_y, active)
-        f_y *= shading_correction(y_si, -direction)
-        pdf_y_rev = reverse_pdf(bsdf_y, ctx_light, y_si, wo_y, active)
+        f_y, pdf_y_rev = adjoint_eval(bsdf_y, y_si, wo_y, -direction, active)
+        pdf_y_fwd = bsdf_y.pdf(ctx_light, y_si, wo_y, active)
         cos_z = dr.dot(z.n, direction)
         cos_y = dr.dot(y_si.n, direction)
         w_light = (self.h(_mis.pdf_w_to_a(pdf_z_fwd, dist2, cos_y))

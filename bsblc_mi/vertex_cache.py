@@ -9,6 +9,10 @@ path of a pass (see lvc_bpt.py), so they are not stored.
 Size per vertex (32-bit words): p 3, n 3, shading normal 3, tangent 3, uv 2, wi 3, shape 1,
 prim 1, path length 1, dVCM 1, dVC 1, previous distance 1, beta 3 (RGB) or 4 (spectral): 26 or 27
 words, stored packed in 28 words = 112 bytes (``VertexCache``; ``bytes_per_vertex()``).
+
+Scenes with bump or normal maps use the layout ``LightVerticesWithDerivatives``, which also
+stores the uv derivatives ``dp_du``, ``dp_dv`` those BSDFs perturb the shading frame with: 32 or
+33 words, 128 bytes (RGB) or 144 bytes (spectral). Other scenes do not pay for them.
 """
 from __future__ import annotations
 
@@ -37,20 +41,25 @@ class LightVertices:
         "prev_dist": mi.Float,
     }
 
-    def __init__(self, p=None, n=None, sh_n=None, sh_s=None, uv=None, wi=None, shape=None,
-                 prim_index=None, path_length=None, dVCM=None, dVC=None, beta=None,
-                 prev_dist=None):
-        self.p, self.n, self.sh_n, self.sh_s, self.uv, self.wi = p, n, sh_n, sh_s, uv, wi
-        self.shape, self.prim_index, self.path_length = shape, prim_index, path_length
-        self.dVCM, self.dVC, self.beta, self.prev_dist = dVCM, dVC, beta, prev_dist
+    def __init__(self, **fields):
+        for name in self.DRJIT_STRUCT:
+            setattr(self, name, fields.pop(name, None))
+        if fields:
+            raise TypeError(f"{type(self).__name__}: unknown fields {sorted(fields)}")
 
-    @staticmethod
-    def from_interaction(si: mi.SurfaceInteraction3f, beta: mi.Spectrum, path_length: mi.UInt32,
-                         dVCM: mi.Float, dVC: mi.Float, prev_dist: mi.Float) -> "LightVertices":
+    @classmethod
+    def from_interaction(cls, si: mi.SurfaceInteraction3f, beta: mi.Spectrum,
+                         path_length: mi.UInt32, dVCM: mi.Float, dVC: mi.Float,
+                         prev_dist: mi.Float) -> "LightVertices":
         """``prev_dist`` is the distance to the previous subpath vertex (along ``si.wi``)."""
-        return LightVertices(si.p, si.n, si.sh_frame.n, si.sh_frame.s, si.uv, si.wi,
-                             dr.reinterpret_array(mi.UInt32, si.shape), si.prim_index,
-                             path_length, dVCM, dVC, beta, prev_dist)
+        v = cls(p=si.p, n=si.n, sh_n=si.sh_frame.n, sh_s=si.sh_frame.s, uv=si.uv, wi=si.wi,
+                shape=dr.reinterpret_array(mi.UInt32, si.shape), prim_index=si.prim_index,
+                path_length=path_length, dVCM=dVCM, dVC=dVC, beta=beta, prev_dist=prev_dist)
+        v.store_derivatives(si)
+        return v
+
+    def store_derivatives(self, si: mi.SurfaceInteraction3f) -> None:
+        """The uv derivatives of ``si`` where the layout has them (this one does not)."""
 
     def previous_vertex(self) -> mi.Point3f:
         """Position of the previous subpath vertex."""
@@ -70,7 +79,25 @@ class LightVertices:
         si.t = 1.0  # any finite distance marks the record valid
         si.time = time
         si.wavelengths = wavelengths
+        self.load_derivatives(si)
         return si
+
+    def load_derivatives(self, si: mi.SurfaceInteraction3f) -> None:
+        """Sets the uv derivatives of ``si`` where the layout has them (this one does not)."""
+
+
+class LightVerticesWithDerivatives(LightVertices):
+    """Light vertices that also keep the uv derivatives ``dp_du``, ``dp_dv``: Mitsuba's
+    ``bumpmap`` builds its shading frame from both, ``normalmap`` its tangent from ``dp_du``,
+    so their BSDFs evaluate at a cached vertex as at trace time only with them."""
+
+    DRJIT_STRUCT = {**LightVertices.DRJIT_STRUCT, "dp_du": mi.Vector3f, "dp_dv": mi.Vector3f}
+
+    def store_derivatives(self, si: mi.SurfaceInteraction3f) -> None:
+        self.dp_du, self.dp_dv = si.dp_du, si.dp_dv
+
+    def load_derivatives(self, si: mi.SurfaceInteraction3f) -> None:
+        si.dp_du, si.dp_dv = self.dp_du, self.dp_dv
 
 
 def _components(tp) -> int:
@@ -78,40 +105,40 @@ def _components(tp) -> int:
     return 1 if dr.depth_v(tp) == 1 else dr.size_v(tp)
 
 
-def _words() -> int:
-    """Words of one packed vertex: the fields, padded to whole 4-word packets."""
-    n = sum(_components(tp) for tp in LightVertices.DRJIT_STRUCT.values())
+def _words(layout=LightVertices) -> int:
+    """Words of one packed vertex of ``layout``: the fields, padded to whole 4-word packets."""
+    n = sum(_components(tp) for tp in layout.DRJIT_STRUCT.values())
     return -(-n // 4) * 4
 
 
 def pack(v: LightVertices) -> list:
     """The vertices' fields as ``mi.Vector4f`` packets (integer fields bit-cast, zero padding)."""
     words = []
-    for name, tp in LightVertices.DRJIT_STRUCT.items():
+    for name, tp in type(v).DRJIT_STRUCT.items():
         value = tp(getattr(v, name))
         for c in ([value] if dr.depth_v(tp) == 1 else [value[i] for i in range(dr.size_v(tp))]):
             words.append(dr.reinterpret_array(mi.Float, c) if dr.is_integral_v(c) else c)
-    words += [mi.Float(0.0)] * (_words() - len(words))
+    words += [mi.Float(0.0)] * (_words(type(v)) - len(words))
     return [mi.Vector4f(*words[i:i + 4]) for i in range(0, len(words), 4)]
 
 
-def unpack(packets: list) -> LightVertices:
-    """Inverse of :func:`pack`."""
+def unpack(packets: list, layout=LightVertices) -> LightVertices:
+    """Inverse of :func:`pack` for vertices of ``layout``."""
     words = [packet[i] for packet in packets for i in range(4)]
     fields, at = {}, 0
-    for name, tp in LightVertices.DRJIT_STRUCT.items():
+    for name, tp in layout.DRJIT_STRUCT.items():
         n = _components(tp)
         comps = words[at:at + n]
         if dr.is_integral_v(tp):
             comps = [dr.reinterpret_array(mi.UInt32, c) for c in comps]
         fields[name] = comps[0] if n == 1 else tp(*comps)
         at += n
-    return LightVertices(**fields)
+    return layout(**fields)
 
 
-def bytes_per_vertex() -> int:
-    """Bytes one cached vertex takes in the current variant (the packed record)."""
-    return 4 * _words()
+def bytes_per_vertex(layout=LightVertices) -> int:
+    """Bytes one cached vertex of ``layout`` takes in the current variant (the packed record)."""
+    return 4 * _words(layout)
 
 
 class PackedVertices:
@@ -119,33 +146,47 @@ class PackedVertices:
     a Dr.Jit PyTree, so that frozen kernels (``dr.freeze``) take it as an input.
 
     Args:
-        data: the packed records, seven 4-word packets per slot.
+        data: the packed records, ``_words(layout) / 4`` 4-word packets per slot.
         order: the slot of the i-th vertex.
     """
 
     DRJIT_STRUCT = {"data": mi.Float, "order": mi.UInt32}
+    #: The record type. A class attribute, one subclass per layout: Dr.Jit rebuilds a PyTree
+    #: from its type and fields (in symbolic loops, frozen kernels), without other attributes.
+    layout = LightVertices
 
     def __init__(self, data=None, order=None):
         self.data, self.order = data, order
 
     def gather(self, index: mi.UInt32, active=True) -> LightVertices:
         """The vertices ``index`` (packet gathers)."""
-        packets = _words() // 4
+        packets = _words(self.layout) // 4
         slot = dr.gather(mi.UInt32, self.order, index, active)
         return unpack([dr.gather(mi.Vector4f, self.data, slot * packets + q, active)
-                       for q in range(packets)])
+                       for q in range(packets)], self.layout)
 
     def positions(self, size: int) -> mi.Point3f:
         """Positions of the first ``size`` vertices."""
         return self.gather(dr.arange(mi.UInt32, size)).p
 
 
+class PackedVerticesWithDerivatives(PackedVertices):
+    """``PackedVertices`` of ``LightVerticesWithDerivatives``."""
+
+    layout = LightVerticesWithDerivatives
+
+
+#: The packed type of each record layout.
+PACKED = {LightVertices: PackedVertices,
+          LightVerticesWithDerivatives: PackedVerticesWithDerivatives}
+
+
 class VertexCache:
     """A fixed-capacity cache filled with ``dr.scatter_inc`` (compact slots, any order), read in
     the order of a per-vertex key (``finish``) so that it does not depend on thread scheduling.
 
-    Each vertex is stored packed, its 26 (RGB) or 27 (spectral) words padded to 28, as seven
-    4-word packets in one flat array (array of structures): a uniformly drawn vertex is then
+    Each vertex is stored packed, its 26 (RGB) or 27 (spectral) words padded to 28 (32 or 36
+    with derivatives), as seven (eight, nine) 4-word packets in one flat array (array of structures): a uniformly drawn vertex is then
     read by seven packet gathers from two cache lines, where a structure of arrays needs a cache
     miss per field. Drawing 400 k random vertices of an 80 k-vertex cache took 2.0 ms packed
     against 14.7 ms as a structure of arrays.
@@ -155,20 +196,24 @@ class VertexCache:
         buffers: the arrays of ``buffers()`` (a cache filled by a frozen kernel, which
             allocates them itself: writing into input arrays would copy them on every call).
         key_type: type of the order keys (``mi.UInt32``, or ``mi.UInt64`` for keys past 2^32).
+        layout: the record type of the vertices (``LightVertices`` or
+            ``LightVerticesWithDerivatives``).
     """
 
-    def __init__(self, capacity: int, buffers: tuple = None, key_type=None):
+    def __init__(self, capacity: int, buffers: tuple = None, key_type=None,
+                 layout=LightVertices):
         self.capacity = int(capacity)
-        self._packets = _words() // 4
+        self.layout = layout
+        self._packets = _words(layout) // 4
         if buffers is None:
             # Uninitialised: only appended slots are read, so zeroing would be wasted.
-            buffers = (dr.empty(mi.Float, self.capacity * _words()),
+            buffers = (dr.empty(mi.Float, self.capacity * _words(layout)),
                        dr.empty(key_type or mi.UInt32, self.capacity),  # order keys (append)
                        mi.UInt32(0))                                    # one-element atomic counter
             dr.make_opaque(*buffers)
         data, self.keys, self.counter = buffers
         # The order has one entry for an empty cache, whose reads are all masked.
-        self.vertices = PackedVertices(data, dr.zeros(mi.UInt32, 1))
+        self.vertices = PACKED[layout](data, dr.zeros(mi.UInt32, 1))
         # Opaque: the capacity changes from pass to pass and must not recompile the light pass.
         self._capacity = dr.opaque(mi.UInt32, self.capacity)
         self._sorted_keys = None  # the keys in order (finish)
@@ -183,6 +228,7 @@ class VertexCache:
 
         ``key`` orders the vertices after ``finish``; vertices of equal keys stay in the order in
         which one lane appends them (the sort is stable)."""
+        assert type(v) is self.layout, f"a {type(v).__name__} record in a {self.layout.__name__} cache"
         slot = dr.scatter_inc(self.counter, mi.UInt32(0), active)
         if not dr.flag(dr.JitFlag.SymbolicScope):
             # Outside a loop (the light kernel's), the scatters below may run as separate

@@ -190,14 +190,162 @@ def _frame_perturbing_bsdfs():
 
 
 @pytest.mark.parametrize("case", list(_frame_perturbing_bsdfs()))
-def test_bump_and_normal_maps_are_rejected(case):
-    """They perturb the shading frame with the uv derivatives, which cached light vertices do
-    not keep (a bump-mapped box rendered 25% too dark against path before this check)."""
-    from bsblc_mi.support import UnsupportedBSDFError
+def test_bump_and_normal_maps_get_the_cache_layout_with_derivatives(case):
+    """A scene with a bump or normal map, also nested, caches the uv derivatives those BSDFs
+    read (128 bytes per vertex in RGB); other scenes keep the 112-byte record."""
+    from bsblc_mi.vertex_cache import LightVerticesWithDerivatives, bytes_per_vertex
     scene = diffuse_box(res=8, spp=1)
+    integ = load_integrator("lvc_bpt")
+    integ.render(mi.load_dict(scene), seed=0, spp=1)
+    assert integ.last_stats["bytes_per_cached_vertex"] == bytes_per_vertex() == 112
     scene["floor"]["bsdf"] = _frame_perturbing_bsdfs()[case]
-    with pytest.raises(UnsupportedBSDFError, match="bump or normal map.*'path'"):
-        load_integrator("lvc_bpt").render(mi.load_dict(scene), seed=0, spp=1)
+    integ.render(mi.load_dict(scene), seed=0, spp=1)
+    assert integ.last_stats["bytes_per_cached_vertex"] == \
+        bytes_per_vertex(LightVerticesWithDerivatives) == (144 if mi.is_spectral else 128)
+    assert integ.last_stats["cache_vertices"] > 0
+
+
+def bump_mapped_box(kind: str, flip: bool = False) -> mi.Scene:
+    """The diffuse box with a random height field (``bumpmap``, strong slopes) or a wavy normal
+    map (``normalmap``) on floor, back wall and ceiling, or with a bump-mapped glass ball
+    (``glass``: the delta refraction of light subpaths about the perturbed normal). ``flip``:
+    Mitsuba's default ``flip_invalid_normals``, which makes these BSDFs non-reciprocal."""
+    rng = np.random.default_rng(0)
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    white = scene["floor"]["bsdf"]
+    if kind == "normalmap":
+        n = np.zeros((16, 16, 3), np.float32)
+        n[..., 0] = 0.4 * np.sin(np.arange(16) / 2.0)[None, :]
+        n[..., 2] = 1.0
+        n /= np.linalg.norm(n, axis=2, keepdims=True)
+        texture = {"type": "bitmap", "bitmap": mi.Bitmap(n * 0.5 + 0.5), "raw": True}
+        bsdf = {"type": "normalmap", "normalmap": texture, "bsdf": white}
+    else:
+        heights = {"type": "bitmap", "raw": True,
+                   "bitmap": mi.Bitmap(rng.random((16, 16, 1)).astype(np.float32))}
+        bsdf = {"type": "bumpmap", "arbitrary": heights, "scale": 0.5, "bsdf": white}
+    bsdf["flip_invalid_normals"] = flip
+    if kind == "glass":
+        scene["ball"] = {"type": "sphere", "center": [0, -0.5, 0], "radius": 0.45,
+                         "bsdf": dict(bsdf, scale=0.3, bsdf={"type": "dielectric"})}
+    else:
+        for wall in ("floor", "back", "ceiling"):
+            scene[wall]["bsdf"] = bsdf
+    return mi.load_dict(scene)
+
+
+@pytest.mark.parametrize("kind", ["bumpmap", "normalmap", "glass"])
+def test_bump_and_normal_maps_match_path(kind):
+    """Without the uv derivatives in the cache a bump-mapped box rendered 25% too dark, and
+    with them but the importance-mode value corrected with the unperturbed shading normal
+    still 7% too bright (adjoint_eval)."""
+    compare(bump_mapped_box(kind), "path", f"frame_{kind}", hide_emitters=True)
+
+
+def test_bump_map_that_flips_normals_stays_close_to_path():
+    """Mitsuba's default flip makes the BSDF non-reciprocal (support.is_reciprocal_in_support);
+    with MIS the image still agrees with path at this test's sensitivity (measured: -0.15%,
+    up to 2% in parts; Mitsuba's own ptracer +7%)."""
+    compare(bump_mapped_box("bumpmap", flip=True), "path", "frame_bumpmap_flip",
+            hide_emitters=True)
+
+
+def test_non_reciprocal_bump_maps_are_found_and_named():
+    from bsblc_mi.support import is_reciprocal_in_support, non_reciprocal_warnings
+    for kind in ("bumpmap", "normalmap", "glass"):
+        for flip in (False, True):
+            scene = bump_mapped_box(kind, flip)
+            bsdfs = [s.bsdf() for s in scene.shapes() if s.bsdf().class_name() != "SmoothDiffuse"]
+            assert bsdfs and all(is_reciprocal_in_support(b) != flip for b in bsdfs), (kind, flip)
+            messages = non_reciprocal_warnings(scene, "lvc_bpt")
+            assert bool(messages) == flip
+            assert all("flip_invalid_normals=false" in m for m in messages)
+    for plain in ({"type": "diffuse"}, {"type": "dielectric"}, {"type": "roughplastic"},
+                  {"type": "conductor"}, {"type": "thindielectric"}):
+        assert is_reciprocal_in_support(mi.load_dict(plain)), plain
+
+
+@pytest.mark.parametrize("bsdf", [
+    {"type": "diffuse"}, {"type": "roughdielectric", "alpha": 0.3},
+    {"type": "roughplastic", "alpha": 0.2},
+    {"type": "principled", "roughness": 0.4, "metallic": 0.3, "spec_trans": 0.5},
+    {"type": "twosided", "bsdf": {"type": "roughconductor", "alpha": 0.2}},
+    {"type": "blendbsdf", "weight": 0.4, "bsdf_0": {"type": "diffuse"},
+     "bsdf_1": {"type": "roughdielectric", "alpha": 0.1}},
+    {"type": "roughconductor", "alpha_u": 0.05, "alpha_v": 0.4}], ids=lambda b: b["type"])
+def test_adjoint_is_the_importance_mode_value_with_the_shading_normal_correction(bsdf):
+    """Where the BSDF's shading normal is the interaction's, adjoint_eval (the radiance-mode
+    BSDF of the reversed pair) equals Mitsuba's importance-mode value times Veach's
+    shading-normal correction |n_s.wi n_g.wo| / |n_s.wo n_g.wi| [Veach 1997, 5.3], and its
+    density is the reverse density; shading and geometric normals differ here, and the
+    directions cover both sides."""
+    from bsblc_mi.lvc_bpt import adjoint_eval, reverse_pdf
+    n = 4096
+    rng = mi.PCG32(n, 5)
+
+    def direction():
+        return dr.normalize(mi.Vector3f(*[rng.next_float32() * 2 - 1 for _ in range(3)]))
+
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.n = mi.Normal3f(dr.normalize(mi.Vector3f(0.1, 0, 1)))
+    si.sh_frame = mi.Frame3f(dr.normalize(mi.Vector3f(0, 0.1, 1)))
+    if mi.is_spectral:
+        si.wavelengths = dr.full(mi.Spectrum, 550.0, n)
+    si.wi = si.to_local(direction())
+    wo_world = direction()
+    wo = si.to_local(wo_world)
+    b = mi.load_dict(bsdf)
+    value, pdf_rev = adjoint_eval(b, si, wo, wo_world, True)
+    ng_wi, ng_wo = dr.dot(si.n, si.to_world(si.wi)), dr.dot(si.n, wo_world)
+    consistent = (ng_wi * si.wi.z > 0) & (ng_wo * wo.z > 0)
+    veach = dr.select(consistent, dr.abs(si.wi.z * ng_wo) / dr.abs(wo.z * ng_wi), 0.0)
+    expected = b.eval(mi.BSDFContext(mi.TransportMode.Importance), si, wo) * veach
+    value, expected = np.asarray(value), np.asarray(expected)
+    assert (expected > 0).any()
+    err = np.abs(value - expected) / np.maximum(np.abs(expected), 1e-3 * expected.max())
+    assert err.max() < 2e-3
+    expected_pdf = reverse_pdf(b, mi.BSDFContext(mi.TransportMode.Importance), si, wo, True)
+    assert np.allclose(np.asarray(pdf_rev), np.asarray(expected_pdf), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("bsdf", [{"type": "dielectric", "int_ior": 1.5}, {"type": "conductor"},
+                                  {"type": "thindielectric"}, {"type": "plastic"}],
+                         ids=lambda b: b["type"])
+def test_delta_adjoint_factor_is_the_shading_normal_correction(bsdf):
+    """For a delta lobe about the interaction's own shading normal the factor (which finds the
+    lobe's normal from the sampled pair) is Veach's correction."""
+    from bsblc_mi.lvc_bpt import delta_adjoint_factor
+    n = 4096
+    rng = mi.PCG32(n, 3)
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.n = mi.Normal3f(dr.normalize(mi.Vector3f(0.1, 0, 1)))
+    si.sh_frame = mi.Frame3f(dr.normalize(mi.Vector3f(0, 0.1, 1)))
+    wi = dr.normalize(mi.Vector3f(*[rng.next_float32() * 2 - 1 for _ in range(3)]))
+    si.wi = si.to_local(wi)
+    b = mi.load_dict(bsdf)
+    bs, _ = b.sample(mi.BSDFContext(mi.TransportMode.Importance), si, rng.next_float32(),
+                     mi.Point2f(rng.next_float32(), rng.next_float32()))
+    # (| zeros: a conductor's sample type and density are width-1 literals)
+    delta = np.asarray(mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta) & (bs.pdf > 0)) \
+        | np.zeros(n, bool)
+    wo_world = si.to_world(bs.wo)
+    ng_wi, ng_wo = dr.dot(si.n, wi), dr.dot(si.n, wo_world)
+    consistent = (ng_wi * si.wi.z > 0) & (ng_wo * bs.wo.z > 0)
+    veach = dr.select(consistent, dr.abs(si.wi.z * ng_wo) / dr.abs(bs.wo.z * ng_wi), 0.0)
+    got = np.asarray(delta_adjoint_factor(si, bs, wo_world))[delta]
+    assert delta.sum() > 200
+    assert np.allclose(got, np.asarray(veach)[delta], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_light_tracing_alone_is_unbiased_on_a_bump_map():
+    """Light tracing alone (no MIS to hide it) carries the adjoint of a bump-mapped BSDF,
+    whose shading normal Mitsuba keeps inside the BSDF: adjoint_eval gets it without knowing
+    that normal. (With Mitsuba's default flip of invalid normals it came out 2.5% too dark:
+    the BSDF is not reciprocal there.)"""
+    compare(bump_mapped_box("bumpmap"), "path", "debug_light_tracing_bumpmap",
+            hide_emitters=True, debug_technique="light_tracing", max_detectable_rel=0.15,
+            spp=4 * SPP)
 
 
 def test_power_heuristic_matches_path(box_scene):
