@@ -38,7 +38,8 @@ from . import mis as _mis
 from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .lobe import EyeLobe
-from .rays import offset_floor, offset_origin, spawn_ray, spawn_ray_to
+from .rays import (camera_sees, offset_floor, offset_origin, past_hidden_emitters, spawn_ray,
+                   spawn_ray_to)
 from .search import group_starts
 from .support import check_scene, non_reciprocal_warnings, vertex_layout
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
@@ -239,7 +240,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
          throughput; on light subpaths relative to the emitted power). (Default: 5)
      * - hide_emitters
        - |bool|
-       - Hide directly visible emitters. (Default: false)
+       - Hide directly visible emitters: camera rays pass through them and see what lies
+         behind, as in Mitsuba's ``path`` and ``volpath``. (Default: false)
      * - light_paths
        - |int|
        - Light subpaths per pixel and pass. (Default: 1)
@@ -704,7 +706,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         value = v.beta * f * importance * wav_weight * self.weight("light_tracing", w_light, 0.0)
         value = value / self._lp
         active &= dr.any(value != 0)
-        active &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), active)
+        if self.hide_emitters:
+            # The camera sees through emitters (rays.py), so neither their surfaces nor
+            # anything they hide from it
+            active &= si.emitter(scene) == None  # noqa: E711
+            active &= camera_sees(scene, si, ds.p, self._ray_floor, active)
+        else:
+            active &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), active)
         value = self.discard_nonfinite(value, active)
         if sensor.film().rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, sensor.film(), ds.uv, value, wavelengths, active)
@@ -761,7 +769,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             mean_connections=mi.Float(mi.Float64(connectable) / n_light),  # E[n_c] = |C_d| / N
             light_per_eye=self._lp)
         view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
-        pos, wavelengths, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths", table)(
+        pos, wavelengths, alpha, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths",
+                                                                               table)(
             scene, sensor, table, cache.vertices, inputs, view, float(time),
             self._recording_key())
         if dr.width(L_hit) != width * height:  # a replay with a wrong launch size (dr.freeze)
@@ -781,7 +790,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                              + contributions["connection"]}
         for key, value in contributions.items():
             eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
-                                alpha=1.0)
+                                alpha=alpha)
         if self.technique is not None:
             self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),
@@ -808,8 +817,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             view: (crop width, height, crop offset x, y, film width, height).
 
         Returns:
-            (pixel positions, wavelengths, emitter-hit, NEE and connection contributions, and
-            the BSLC eye records (eye_records, eye_alpha, eye_ok) or ``()``)."""
+            (pixel positions, wavelengths, alpha (1 where the camera ray meets a surface or a
+            visible environment, as in Mitsuba's path), emitter-hit, NEE and connection
+            contributions, and the BSLC eye records (eye_records, eye_alpha, eye_ok) or
+            ``()``)."""
         width, height, offset_x, offset_y, film_w, film_h = view
         n = width * height
         sampler = mi.load_dict({"type": "independent"})
@@ -823,9 +834,15 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         ray, ray_weight = sensor.sample_ray(
             time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), aperture)
         wavelengths = ray.wavelengths
+        if dr.hint(self.hide_emitters, mode="scalar"):
+            ray = past_hidden_emitters(scene, ray, self._ray_floor)  # as Mitsuba's path (rays.py)
         last_class = self._length_classes - 1
         pick_seed = inputs.seed ^ 0x70696B73  # cache picks (cache_pick)
         # Loop state
+        # Alpha as in Mitsuba's path: 1 where the camera ray meets a surface, or everywhere when
+        # a (not hidden) environment light lies behind.
+        visible_sky = scene.environment() is not None and not self.hide_emitters
+        film_alpha = dr.full(mi.Float, 1.0 if visible_sky else 0.0, n)
         beta = mi.Spectrum(ray_weight)           # eye subpath throughput
         L_hit = mi.Spectrum(0.0)                 # s = 0 contributions
         L_nee = mi.Spectrum(0.0)                 # s = 1 contributions
@@ -858,6 +875,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # pinhole: take the primary hit's area density from the sensor instead, importance
             # times the cosine [MITSUBA_NOTES, camera densities].
             first = valid & (depth == 1)
+            film_alpha[first] = 1.0
             # The same aperture sample gives the camera ray's own lens point (a pinhole ignores
             # it; a thin lens's importance at the aperture centre was 0 for some first hits).
             _, importance = sensor.sample_direction(si, aperture, first)
@@ -956,7 +974,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             ray = spawn_ray(si, wo_world, self._ray_floor)
 
         records = (eye_records, eye_alpha, eye_ok) if use_bslc else ()
-        return pos, wavelengths, L_hit, L_nee, L_conn, records
+        return pos, wavelengths, film_alpha, L_hit, L_nee, L_conn, records
 
     @staticmethod
     def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,

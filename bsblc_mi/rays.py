@@ -44,3 +44,38 @@ def spawn_ray_to(it: mi.Interaction3f, target: mi.Point3f, floor: float) -> mi.R
     d = target - o
     dist = dr.norm(d)
     return mi.Ray3f(o, d / dist, dist * (1.0 - mi.math.ShadowEpsilon), it.time, it.wavelengths)
+
+
+# --- hide_emitters: camera rays see through emitters -----------------------------------------
+# Mitsuba's ``path`` and ``volpath`` with ``hide_emitters`` let a camera ray pass through every
+# emitter it meets before a surface and render what lies behind it (a light in front of a lit
+# wall shows the wall, measured; ``ptracer`` renders it black). The integrators here follow
+# ``path``: the eye subpath starts behind those emitters, and light tracing's ray to the camera
+# (the reversed camera ray) passes them.
+
+@dr.syntax
+def past_hidden_emitters(scene: mi.Scene, ray: mi.Ray3f, floor: float) -> mi.Ray3f:
+    """``ray`` restarted behind the emitters it hits before any other surface."""
+    si = scene.ray_intersect(ray, mi.RayFlags.Minimal, coherent=True)
+    hidden = si.is_valid() & (si.emitter(scene) != None)  # noqa: E711
+    while dr.hint(hidden, label="past hidden emitters"):
+        ray[hidden] = spawn_ray(si, ray.d, floor)
+        si = scene.ray_intersect(ray, mi.RayFlags.Minimal, coherent=False, active=hidden)
+        hidden &= si.is_valid() & (si.emitter(scene) != None)  # noqa: E711
+    return ray
+
+
+@dr.syntax
+def camera_sees(scene: mi.Scene, it: mi.Interaction3f, camera: mi.Point3f, floor: float,
+                active: mi.Bool) -> mi.Bool:
+    """Whether nothing but emitters lies between ``it`` and the camera point ``camera``."""
+    ray = spawn_ray_to(it, camera, floor)
+    visible = mi.Bool(active)
+    searching = mi.Bool(active)
+    while dr.hint(searching, label="camera visibility past emitters"):
+        si = scene.ray_intersect(ray, mi.RayFlags.Minimal, coherent=False, active=searching)
+        hit = searching & si.is_valid()
+        visible &= ~hit | (si.emitter(scene) != None)  # noqa: E711
+        searching = hit & visible
+        ray[searching] = spawn_ray_to(si, camera, floor)
+    return visible

@@ -348,6 +348,72 @@ def test_light_tracing_alone_is_unbiased_on_a_bump_map():
             spp=4 * SPP)
 
 
+def lamps_before_a_wall() -> mi.Scene:
+    """Two stacked area lights facing a wall, the nearer one with a white BSDF, between it and
+    the camera, and a dim constant environment: with hide_emitters the camera sees the wall
+    through them in Mitsuba's path."""
+    T = mi.ScalarTransform4f
+    white_lamp = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.9}}
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 30,
+                   "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": RES, "height": RES,
+                            "rfilter": {"type": "box"}, "pixel_format": "rgb"}},
+        "wall": {"type": "rectangle", "to_world": T().scale(3), "bsdf": {"type": "diffuse"}},
+        "lamp": {"type": "rectangle",
+                 "to_world": T().translate([0, 0, 1.5]).rotate([0, 1, 0], 180).scale(0.4),
+                 "bsdf": white_lamp,
+                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 5.0}}},
+        "lamp_behind": {"type": "rectangle",
+                        "to_world": T().translate([0, 0, 1]).rotate([0, 1, 0], 180).scale(0.5),
+                        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 5.0}}},
+        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": 0.1}}})
+
+
+@pytest.mark.parametrize("technique", ["", "light_tracing"])
+def test_hidden_emitters_are_seen_through_as_in_path(technique):
+    """Mitsuba's path (and volpath) with hide_emitters render what lies behind directly visible
+    emitters, not black (ptracer's): lvc_bpt did, and light tracing also connected the white
+    lamp's own surface to the camera. Also light tracing alone (its ray to the camera passes
+    the lamps)."""
+    compare(lamps_before_a_wall(), "path", f"hidden_emitters_{technique or 'mis'}",
+            hide_emitters=True, max_depth=3, debug_technique=technique,
+            max_detectable_rel=0.15 if technique else 0.05, spp=4 * SPP if technique else SPP)
+
+
+@pytest.mark.parametrize("sky", [False, True])
+@pytest.mark.parametrize("hide", [False, True])
+def test_alpha_is_paths(sky, hide):
+    """The alpha channel of an RGBA film is Mitsuba's path's: 1 where the camera ray meets a
+    surface (also behind a hidden lamp), and in the background only where an environment is
+    visible (it was 1 everywhere)."""
+    T = mi.ScalarTransform4f
+    scene = {"type": "scene",
+             "sensor": {"type": "perspective", "fov": 30,
+                        "to_world": T().look_at(origin=[0, 0, 4], target=[0, 0, 0], up=[0, 1, 0]),
+                        "film": {"type": "hdrfilm", "width": 16, "height": 16,
+                                 "rfilter": {"type": "box"}, "pixel_format": "rgba"}},
+             "wall": {"type": "rectangle", "to_world": T().scale(0.8), "bsdf": {"type": "diffuse"}},
+             "lamp": {"type": "rectangle", "to_world": T().translate([0.5, 0.5, 1]).scale(0.3),
+                      "emitter": {"type": "area"}},
+             "bulb": {"type": "point", "position": [0, 0, 2]}}
+    if sky:
+        scene["sky"] = {"type": "constant"}
+    scene = mi.load_dict(scene)
+    alphas = {}
+    for name in ("path", "lvc_bpt"):
+        image = np.asarray(mi.render(scene, integrator=load_integrator(name, hide_emitters=hide),
+                                     spp=4, seed=1))
+        assert image.shape[-1] == 4
+        alphas[name] = image[..., 3]
+    # background corner, wall, the lamp (in front of the wall), and the image's mean
+    for y, x in ((0, 0), (8, 8), (4, 11)):
+        assert alphas["lvc_bpt"][y, x] == alphas["path"][y, x], (y, x)
+    assert alphas["lvc_bpt"].mean() == pytest.approx(alphas["path"].mean(), abs=0.02)
+    assert alphas["lvc_bpt"][0, 0] == (1.0 if sky and not hide else 0.0)
+
+
 def test_power_heuristic_matches_path(box_scene):
     compare(box_scene, "path", "diffuse_box_power", hide_emitters=True, mis="power")
 
@@ -412,12 +478,14 @@ def furnace(shape: str, rho: float = 0.5, le: float = 1.0, res: int = 16) -> mi.
 
 def check_furnace(shape: str, max_depth: int, replicas: int, spp: int,
                   max_detectable_rel: float = 0.015, **params):
-    """Hidden emitters: every pixel is exactly le * sum_{k=1}^{m-1} rho^k."""
+    """Every pixel sees the shell's emission le, exactly (every camera ray hits it, unweighted),
+    plus its reflected light, exactly le * sum_{k=1}^{m-1} rho^k: the image minus le is tested.
+    (Hidden emitters would hide the whole shell: the camera sees through them, as in path.)"""
     rho, le = 0.5, 1.0
     scene = furnace(shape, rho, le)
     exact = le * sum(rho ** k for k in range(1, max_depth))
-    test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=max_depth,
-                                                  hide_emitters=True, **params), replicas, spp)
+    test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=max_depth, **params),
+                           replicas, spp) - le
     ref = np.full((2,) + test.shape[1:], exact)  # no noise: Welch's df falls back to K - 1
     return assert_regions_agree(test, ref, f"furnace_{shape}", blocks=(2, 2),
                                 max_detectable_rel=max_detectable_rel)
