@@ -37,14 +37,15 @@ def example(name: str, **defines) -> mi.Scene:
 
 
 def compare(scene: mi.Scene, reference: str, name: str, ref_params=None,
-            max_detectable_rel: float = 0.05, spp: int = SPP, **params):
+            max_detectable_rel: float = 0.05, spp: int = SPP, ref_spp: int = REF_SPP,
+            **params):
     """lvc_bpt vs a Mitsuba integrator at the same max_depth, region means over replicas."""
     params.setdefault("max_depth", DEPTH)
     ref_params = dict(ref_params or {}, max_depth=params["max_depth"])
     if "hide_emitters" in params:
         ref_params.setdefault("hide_emitters", params["hide_emitters"])
     test = render_replicas(scene, load_integrator("lvc_bpt", **params), REPLICAS, spp, seed=0)
-    ref = render_replicas(scene, load_integrator(reference, **ref_params), REPLICAS, REF_SPP,
+    ref = render_replicas(scene, load_integrator(reference, **ref_params), REPLICAS, ref_spp,
                           seed=10_000)
     return assert_regions_agree(test, ref, name, max_detectable_rel=max_detectable_rel)
 
@@ -346,6 +347,45 @@ def test_light_tracing_alone_is_unbiased_on_a_bump_map():
     compare(bump_mapped_box("bumpmap"), "path", "debug_light_tracing_bumpmap",
             hide_emitters=True, debug_technique="light_tracing", max_detectable_rel=0.15,
             spp=4 * SPP)
+
+
+def _bsdf_cases() -> dict:
+    rng = np.random.default_rng(1)
+    texture = {"type": "bitmap",
+               "bitmap": mi.Bitmap(rng.random((8, 8, 1)).astype(np.float32) * 0.5 + 0.02)}
+    return {
+        "blendbsdf": {"type": "blendbsdf", "weight": 0.3, "bsdf_0": {"type": "diffuse"},
+                      "bsdf_1": {"type": "roughconductor", "alpha": 0.1}},
+        "twosided pair": {"type": "twosided", "bsdf_0": {"type": "diffuse"},
+                          "bsdf_1": {"type": "roughconductor", "alpha": 0.2}},
+        "principled": {"type": "principled", "base_color": {"type": "rgb", "value": [0.6, 0.5, 0.4]},
+                       "roughness": 0.4, "metallic": 0.3, "specular": 0.5},
+        "principledthin": {"type": "principledthin", "roughness": 0.4, "diff_trans": 0.3,
+                           "base_color": {"type": "rgb", "value": [0.6, 0.5, 0.4]}},
+        "plastic": {"type": "plastic"},
+        "twosided roughplastic": {"type": "twosided",
+                                  "bsdf": {"type": "roughplastic", "alpha": 0.3}},
+        "textured roughness": {"type": "roughconductor", "alpha": texture},
+        "anisotropic": {"type": "roughconductor", "alpha_u": 0.05, "alpha_v": 0.4},
+        "roughdielectric": {"type": "roughdielectric", "alpha": 0.2},
+        "thindielectric": {"type": "thindielectric"},
+    }
+
+
+_FAST_BSDFS = ("blendbsdf", "twosided pair", "principled")
+
+
+@pytest.mark.parametrize("case", [c if c in _FAST_BSDFS else pytest.param(c, marks=pytest.mark.slow)
+                                  for c in _bsdf_cases()])
+def test_bsdf_matches_path(case):
+    """Floor and back wall of the diffuse box with each BSDF (blend, two-sided, layered,
+    textured, anisotropic, transmissive: light leaves through the dielectric walls)."""
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    for wall in ("floor", "back"):
+        scene[wall]["bsdf"] = _bsdf_cases()[case]
+    noisy = case in ("anisotropic", "thindielectric")  # caustics off a sharp lobe
+    compare(mi.load_dict(scene), "path", f"bsdf_{case.replace(' ', '_')}", hide_emitters=True,
+            spp=4 * SPP if noisy else SPP, ref_spp=4 * REF_SPP if noisy else REF_SPP)
 
 
 def lamps_before_a_wall() -> mi.Scene:
