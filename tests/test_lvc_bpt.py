@@ -388,6 +388,21 @@ def test_bsdf_matches_path(case):
             spp=4 * SPP if noisy else SPP, ref_spp=4 * REF_SPP if noisy else REF_SPP)
 
 
+def test_instanced_shapes_match_path():
+    """Three instances of a shape group (rough plastic cubes, rotated): cached vertices keep
+    world-space frames and the instanced shape's BSDF."""
+    S = mi.ScalarTransform4f
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    scene["group"] = {"type": "shapegroup",
+                      "cube": {"type": "cube", "to_world": S().scale(0.15),
+                               "bsdf": {"type": "roughplastic", "alpha": 0.2}}}
+    for i, (x, z) in enumerate([(-0.4, -0.3), (0.3, 0.1), (0.0, -0.6)]):
+        scene[f"instance_{i}"] = {"type": "instance",
+                                  "shapegroup": {"type": "ref", "id": "group"},
+                                  "to_world": S().translate([x, -0.8, z]).rotate([0, 1, 0], 30 * i)}
+    compare(mi.load_dict(scene), "path", "instances", hide_emitters=True)
+
+
 def lamps_before_a_wall() -> mi.Scene:
     """Two stacked area lights facing a wall, the nearer one with a white BSDF, between it and
     the camera, and a dim constant environment: with hide_emitters the camera sees the wall
