@@ -717,19 +717,21 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if sensor.film().rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, sensor.film(), ds.uv, value, wavelengths, active)
         else:  # atomic adds: the same image up to the order of float additions
-            splat_block.put(pos=ds.uv, wavelengths=wavelengths, value=value, weight=0.0,
+            pos = ds.uv + mi.Vector2f(sensor.film().crop_offset())  # film coordinates
+            splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
                             alpha=0.0, active=active)
 
     @staticmethod
-    def splat_in_order(block: mi.ImageBlock, film: mi.Film, pos: mi.Point2f, value: mi.Spectrum,
+    def splat_in_order(block: mi.ImageBlock, film: mi.Film, uv: mi.Point2f, value: mi.Spectrum,
                        wavelengths: mi.Spectrum, active: mi.Bool) -> None:
         """Light-tracing splats through a box filter, summed per pixel in the order of the cache
         and added by one lane per pixel: atomic adds of many lanes into one pixel would make the
         image depend on thread scheduling (a pass's splats share its wavelengths, so their sum
-        converts to colour as they would)."""
+        converts to colour as they would). ``uv``: positions in the crop window (as a sensor's
+        ``sample_direction`` gives them), the block's in the film."""
         width, height = film.crop_size()
         offset = mi.Point2i(film.crop_offset())
-        pix = mi.Point2i(dr.floor(pos)) - offset  # the box filter's one pixel
+        pix = mi.Point2i(dr.floor(uv))  # the box filter's one pixel
         active = active & (pix.x >= 0) & (pix.y >= 0) & (pix.x < width) & (pix.y < height)
         pixel = mi.UInt32(pix.y * width + pix.x)
         dr.eval(value, pixel, active)  # one light-tracing kernel for everything below
@@ -768,7 +770,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             connectable=connectable,
             mean_connections=mi.Float(mi.Float64(connectable) / n_light),  # E[n_c] = |C_d| / N
             light_per_eye=self._lp)
-        view = (int(width), int(height), *map(int, film.crop_offset()), *map(int, film.size()))
+        view = (int(width), int(height), *map(int, film.crop_offset()))
         pos, wavelengths, alpha, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths",
                                                                                table)(
             scene, sensor, table, cache.vertices, inputs, view, float(time),
@@ -814,14 +816,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         Args:
             vertices: the cache (``PackedVertices``).
             inputs: the pass's values (``EyePassInputs``).
-            view: (crop width, height, crop offset x, y, film width, height).
+            view: (crop width, height, crop offset x, y).
 
         Returns:
             (pixel positions, wavelengths, alpha (1 where the camera ray meets a surface or a
             visible environment, as in Mitsuba's path), emitter-hit, NEE and connection
             contributions, and the BSLC eye records (eye_records, eye_alpha, eye_ok) or
             ``()``)."""
-        width, height, offset_x, offset_y, film_w, film_h = view
+        width, height, offset_x, offset_y = view
         n = width * height
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(inputs.seed, n)
@@ -831,8 +833,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(offset_x, offset_y)
         pos = position_in_pixel(pixel, sampler.next_2d())
         aperture = sampler.next_2d()  # a thin lens's point, found again at the first hit
-        ray, ray_weight = sensor.sample_ray(
-            time, inputs.wav_sample, pos / mi.Vector2f(film_w, film_h), aperture)
+        # The sensor samples the crop window: positions relative to it (pos is in the film).
+        crop_pos = (pos - mi.Vector2f(offset_x, offset_y)) / mi.Vector2f(width, height)
+        ray, ray_weight = sensor.sample_ray(time, inputs.wav_sample, crop_pos, aperture)
         wavelengths = ray.wavelengths
         if dr.hint(self.hide_emitters, mode="scalar"):
             ray = past_hidden_emitters(scene, ray, self._ray_floor)  # as Mitsuba's path (rays.py)

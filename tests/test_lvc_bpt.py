@@ -403,6 +403,18 @@ def test_instanced_shapes_match_path():
     compare(mi.load_dict(scene), "path", "instances", hide_emitters=True)
 
 
+@pytest.mark.parametrize("rfilter", ["box", "gaussian"])
+def test_crop_window_matches_path(rfilter):
+    """A film crop window: Mitsuba's sensor samples the crop (camera rays from positions
+    relative to it) and its sample_direction gives crop positions; the eye pass used
+    film-relative ones and light tracing subtracted the offset twice (the image was off by
+    up to 2.4x row by row)."""
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    scene["sensor"]["film"].update({"crop_offset_x": 8, "crop_offset_y": 4, "crop_width": 16,
+                                    "crop_height": 20, "rfilter": {"type": rfilter}})
+    compare(mi.load_dict(scene), "path", f"crop_{rfilter}", hide_emitters=True)
+
+
 def lamps_before_a_wall() -> mi.Scene:
     """Two stacked area lights facing a wall, the nearer one with a white BSDF, between it and
     the camera, and a dim constant environment: with hide_emitters the camera sees the wall
