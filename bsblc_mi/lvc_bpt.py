@@ -33,10 +33,12 @@ import weakref
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from . import mis as _mis
 from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
+from .film_edges import eye_sample_region, splat_coverage
 from .lobe import EyeLobe
 from .rays import (camera_sees, offset_floor, offset_origin, past_hidden_emitters, spawn_ray,
                    spawn_ray_to)
@@ -123,7 +125,7 @@ def sum_per_group(value, group: mi.UInt32, n_groups: int):
     return total, count
 
 
-def position_in_pixel(pixel: mi.Vector2u, u: mi.Point2f) -> mi.Point2f:
+def position_in_pixel(pixel: mi.Vector2i, u: mi.Point2f) -> mi.Point2f:
     """The film position ``pixel + u`` of a pixel sample, ``u`` in [0, 1)^2, kept inside the
     pixel: in float32 ``pixel + u`` rounds up to ``pixel + 1`` where ``u`` is within half an ulp of
     1 (u > 1 - 2e-6 at x = 60), and a box filter then puts the sample into the next pixel, which
@@ -131,8 +133,11 @@ def position_in_pixel(pixel: mi.Vector2u, u: mi.Point2f) -> mi.Point2f:
     differed in the last bit (measured, about one render in three at 64x64)."""
     lower = mi.Vector2f(pixel)
     upper = lower + 1.0
-    # The largest float below pixel + 1 (positive, so one less in the bit pattern).
-    last = dr.reinterpret_array(mi.Vector2f, dr.reinterpret_array(mi.Vector2u, upper) - 1)
+    # The largest float below pixel + 1: one less in the bit pattern where it is positive, one
+    # more where negative (a sample border starts left of the image), -0's neighbour at 0.
+    bits = dr.reinterpret_array(mi.Vector2u, upper)
+    below = dr.select(upper > 0, bits - 1, dr.select(upper == 0, mi.Vector2u(0x80000001), bits + 1))
+    last = dr.reinterpret_array(mi.Vector2f, below)
     return mi.Point2f(dr.minimum(lower + u, last))
 
 
@@ -416,6 +421,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         film.prepare([])
         film.put_block(splat_block)
         images["light_tracing"] = film.develop() / passes
+        coverage = splat_coverage(film)
+        if coverage is not None:  # edge pixels of a wide filter (film_edges.py)
+            channels = images["light_tracing"].shape[2]
+            images["light_tracing"] /= mi.TensorXf(np.repeat(coverage, channels, axis=2))
         if self.keep_strategy_images:
             self.strategy_images = {k: mi.TensorXf(v) for k, v in images.items()}
         total = images.pop("light_tracing")
@@ -770,15 +779,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             connectable=connectable,
             mean_connections=mi.Float(mi.Float64(connectable) / n_light),  # E[n_c] = |C_d| / N
             light_per_eye=self._lp)
-        view = (int(width), int(height), *map(int, film.crop_offset()))
+        view = (*map(int, eye_sample_region(film)), int(width), int(height),
+                *map(int, film.crop_offset()))
         pos, wavelengths, alpha, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths",
                                                                                table)(
             scene, sensor, table, cache.vertices, inputs, view, float(time),
             self._recording_key())
-        if dr.width(L_hit) != width * height:  # a replay with a wrong launch size (dr.freeze)
+        if dr.width(L_hit) != view[0] * view[1]:  # a replay with a wrong launch size (dr.freeze)
             raise RuntimeError(
                 f"{self.name}: the frozen eye kernel returned {dr.width(L_hit)} samples for "
-                f"{width * height} pixels; render with dr.set_flag(dr.JitFlag.KernelFreezing, "
+                f"{view[0] * view[1]} pixels; render with dr.set_flag(dr.JitFlag.KernelFreezing, "
                 "False) and report the scene")
 
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
@@ -816,25 +826,26 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         Args:
             vertices: the cache (``PackedVertices``).
             inputs: the pass's values (``EyePassInputs``).
-            view: (crop width, height, crop offset x, y).
+            view: (width, height, first x, y of the pixels sampled (film_edges.py), crop
+                width, height, crop offset x, y).
 
         Returns:
             (pixel positions, wavelengths, alpha (1 where the camera ray meets a surface or a
             visible environment, as in Mitsuba's path), emitter-hit, NEE and connection
             contributions, and the BSLC eye records (eye_records, eye_alpha, eye_ok) or
             ``()``)."""
-        width, height, offset_x, offset_y = view
+        width, height, first_x, first_y, crop_w, crop_h, offset_x, offset_y = view
         n = width * height
         sampler = mi.load_dict({"type": "independent"})
         sampler.seed(inputs.seed, n)
         ctx = mi.BSDFContext(mi.TransportMode.Radiance)
         ctx_light = mi.BSDFContext(mi.TransportMode.Importance)
         idx = dr.arange(mi.UInt32, n)
-        pixel = mi.Vector2u(idx % width, idx // width) + mi.Vector2u(offset_x, offset_y)
+        pixel = mi.Vector2i(mi.Vector2u(idx % width, idx // width)) + mi.Vector2i(first_x, first_y)
         pos = position_in_pixel(pixel, sampler.next_2d())
         aperture = sampler.next_2d()  # a thin lens's point, found again at the first hit
         # The sensor samples the crop window: positions relative to it (pos is in the film).
-        crop_pos = (pos - mi.Vector2f(offset_x, offset_y)) / mi.Vector2f(width, height)
+        crop_pos = (pos - mi.Vector2f(offset_x, offset_y)) / mi.Vector2f(crop_w, crop_h)
         ray, ray_weight = sensor.sample_ray(time, inputs.wav_sample, crop_pos, aperture)
         wavelengths = ray.wavelengths
         if dr.hint(self.hide_emitters, mode="scalar"):

@@ -415,6 +415,28 @@ def test_crop_window_matches_path(rfilter):
     compare(mi.load_dict(scene), "path", f"crop_{rfilter}", hide_emitters=True)
 
 
+@pytest.mark.parametrize("sample_border", [False, True])
+@pytest.mark.parametrize("technique", ["", "light_tracing"])
+def test_wide_filter_edges_match_path(sample_border, technique):
+    """The outermost pixel ring with Mitsuba's default gaussian filter: light-tracing splats
+    lose the part of their footprint outside the image (border ring 5% dark with MIS, 16%
+    with light tracing alone, before film_edges.splat_coverage), and sample_border was
+    ignored (the ring 13% bright against path, which samples the border)."""
+    scene = mi.cornell_box()
+    scene["sensor"]["film"].update(width=24, height=24, rfilter={"type": "gaussian"},
+                                   sample_border=sample_border)
+    scene = mi.load_dict(scene)
+    yy, xx = np.mgrid[0:24, 0:24]
+    ring = np.minimum(np.minimum(yy, 23 - yy), np.minimum(xx, 23 - xx)) == 0
+    test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=DEPTH,
+                                                  debug_technique=technique), 16, 32)
+    ref = render_replicas(scene, load_integrator("path", max_depth=DEPTH), 16, 128, seed=10_000)
+    a, b = test[:, ring].mean(axis=(1, 2)), ref[:, ring].mean(axis=(1, 2))
+    se = np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    assert 5 * se < 0.04 * b.mean()  # sensitive to a 4% bias
+    assert abs(a.mean() - b.mean()) < 5 * se, (a.mean(), b.mean(), se)
+
+
 def lamps_before_a_wall() -> mi.Scene:
     """Two stacked area lights facing a wall, the nearer one with a white BSDF, between it and
     the camera, and a dim constant environment: with hide_emitters the camera sees the wall
@@ -592,8 +614,8 @@ def test_pixel_sample_positions_stay_in_their_pixel():
     the sample would go to its neighbour (two samples there in one pass, added by atomics in
     either order, so same-seed images differed in the last bit)."""
     from bsblc_mi.lvc_bpt import position_in_pixel
-    x = dr.arange(mi.UInt32, 8192)
-    pixel = mi.Vector2u(x, 8191 - x)
+    x = mi.Int32(dr.arange(mi.Int32, 8192)) - 8  # a sample border's pixels are negative
+    pixel = mi.Vector2i(x, 8183 - x)
     below_one = float(np.nextafter(np.float32(1), np.float32(0)))  # largest u in [0, 1)
     for u in (0.0, 0.5, 1.0 - 2.0 ** -20, below_one):
         pos = np.asarray(position_in_pixel(pixel, mi.Point2f(u, u)))
