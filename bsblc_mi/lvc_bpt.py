@@ -547,6 +547,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         emitter = dr.gather(mi.EmitterPtr, scene.emitters_dr(), idx)
         position_sample, direction_sample = sampler.next_2d(), sampler.next_2d()
         ray, ray_weight = emitter.sample_ray(time, 0.5, position_sample, direction_sample)
+        # A spot light whose to_world scales gives a direction of that length (the weight is
+        # the unscaled light's, as path and ptracer render it): +8% at scale 2 before this.
+        ray.d = dr.normalize(ray.d)
         ray.wavelengths = wavelengths
         kind, _, _, pick = table.lookup(emitter, True)
         is_area = kind == AREA
@@ -963,7 +966,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # --- s >= 2: connections to n_c uniformly drawn cache vertices [ALGORITHM.md 1],
             # among those whose path fits the depth limit (module note, connectable_counts)
             fits = non_delta & (depth + 2 <= depth_limit)
-            length_class = dr.minimum(dr.select(fits, depth_limit - 2 - depth, 0), last_class)
+            # (max: with max_depth 1 no vertex fits, and a negative int cannot become a UInt32)
+            length_class = dr.minimum(dr.select(fits, max(depth_limit - 2, 0) - depth, 0),
+                                      last_class)
             n_fit = dr.gather(mi.UInt32, inputs.connectable, length_class, fits)
             mean_connections = dr.gather(mi.Float, inputs.mean_connections, length_class, fits)
             n_c = mi.UInt32(dr.floor(mean_connections + sampler.next_1d(non_delta)))

@@ -55,6 +55,14 @@ def test_cornell_box_matches_path():
     compare(example("cornell_box"), "path", "cornell_box", hide_emitters=True)
 
 
+@pytest.mark.parametrize("max_depth", [1, 2])
+def test_shortest_depths_match_path(max_depth):
+    """max_depth 1 shows emitters only (it raised in the eye kernel), 2 direct light, as in
+    Mitsuba's path."""
+    compare(mi.load_dict(diffuse_box(res=RES, spp=SPP, light_size=0.5)), "path",
+            f"max_depth_{max_depth}", max_depth=max_depth)
+
+
 def test_memory_budget_limits_light_paths_and_stays_unbiased():
     """A tiny memory_budget_mb traces fewer light paths than pixels; the image still converges
     to Mitsuba's path (the techniques' counts enter the MIS weights and light tracing)."""
@@ -526,6 +534,10 @@ DELTA_EMITTERS = {
                                                         target=[0.2, -1, -0.3], up=[0, 0, 1]),
              "intensity": {"type": "rgb", "value": [6.0, 6.0, 5.0]}},
 }
+# A to_world that scales: Mitsuba's spot then samples rays with directions of that length (+8%
+# before lvc_bpt normalized them); path and ptracer render the unscaled light.
+DELTA_EMITTERS["scaled spot"] = dict(
+    DELTA_EMITTERS["spot"], to_world=DELTA_EMITTERS["spot"]["to_world"] @ mi.ScalarTransform4f().scale(2))
 
 
 @pytest.mark.parametrize("kind", list(DELTA_EMITTERS))
