@@ -11,7 +11,8 @@ of every technique that can start a path at a light (ALGORITHM.md 2):
 
 Mitsuba's own sampling routines are used for every random decision (``sample_ray``,
 ``sample_emitter_direction``); this module only rebuilds the densities those routines imply, per
-emitter type, from a small table indexed by the emitter's registry id. ``tests/test_emitters.py``
+emitter type, from a small table indexed by the emitter's registry id. The one exception is
+where an infinite light's ray starts (``scene_bounding_sphere``). ``tests/test_emitters.py``
 checks each type against Mitsuba's combined weights.
 """
 from __future__ import annotations
@@ -20,6 +21,7 @@ import math
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 # Emitter kinds of the table; anything else is rejected with a clear error.
 AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT = 0, 1, 2, 3, 4
@@ -36,6 +38,35 @@ _KIND_OF_CLASS = {
 
 class UnsupportedEmitterError(ValueError):
     """The scene holds an emitter type whose densities this integrator does not know."""
+
+
+def scene_bounding_sphere(scene: mi.Scene) -> tuple:
+    """(centre, radius) of a sphere around every shape of the scene, slightly enlarged as
+    Mitsuba's infinite lights enlarge theirs.
+
+    Mitsuba 3.9 merges rectangles (and meshes) that share a BSDF into one mesh whose bounding
+    box is empty, so ``scene.bbox()``, and the sphere its infinite lights emit from, leave them
+    out: light subpaths from a constant or directional light missed a box's walls (-44% to
+    -100% against ``path``). Meshes are bounded by their vertices here, other shapes by their
+    boxes. (Mitsuba's environment map also places its ray origins wrongly when rotated, +15%:
+    the integrators start those rays themselves, ``infinite_ray_origin``.)"""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for shape in scene.shapes():
+        params = mi.traverse(shape) if shape.is_mesh() else {}
+        if "vertex_positions" in params:  # (a rectangle is a mesh without this parameter)
+            positions = np.asarray(params["vertex_positions"]).reshape(-1, 3)
+            if len(positions):
+                lo, hi = np.minimum(lo, positions.min(0)), np.maximum(hi, positions.max(0))
+        else:
+            box = shape.bbox()
+            if box.valid():
+                lo, hi = np.minimum(lo, np.asarray(box.min)), np.maximum(hi, np.asarray(box.max))
+    if not np.all(np.isfinite(lo)):
+        return [0.0, 0.0, 0.0], 1.0  # no bounded shape: nothing to light
+    center = 0.5 * (lo + hi)
+    radius = float(np.linalg.norm(hi - center))
+    eps = float(mi.math.RayEpsilon)
+    return center.tolist(), max(radius * (1.0 + eps), eps)
 
 
 class EmitterTable:
@@ -59,7 +90,7 @@ class EmitterTable:
         sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         textured = [0] * size            # 1: an area light with spatially varying radiance
-        bsphere = scene.bbox().bounding_sphere()
+        center, radius = scene_bounding_sphere(scene)
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
             name = e.class_name()
@@ -71,7 +102,12 @@ class EmitterTable:
             weight[i] = float(e.sampling_weight()) / total_weight
             if kind[i] == AREA:
                 shape = e.get_shape()
-                area = float(dr.sum(shape.surface_area())[0])
+                try:
+                    area = float(dr.sum(shape.surface_area())[0])
+                except RuntimeError as error:  # e.g. 'ellipsoids': "not implemented"
+                    raise UnsupportedEmitterError(
+                        f"an area light on a '{shape.class_name()}' shape is not supported: "
+                        f"Mitsuba cannot give its surface area ({error})") from None
                 # A zero-area light emits nothing: zero densities make its paths inactive.
                 inv_area[i] = 1.0 / area if area > 0 else 0.0
                 # A textured light samples its points by the texture (also for NEE, where
@@ -96,7 +132,7 @@ class EmitterTable:
                 cone_pdf[i] = 1.0 / (2.0 * math.pi * (1.0 - cos_cutoff))
             elif kind[i] in (DIRECTIONAL, ENVIRONMENT):
                 # Infinite lights emit from a disk of the scene's bounding-sphere radius.
-                inv_area[i] = 1.0 / (math.pi * self._disk_radius(e, bsphere) ** 2)
+                inv_area[i] = 1.0 / (math.pi * radius ** 2)
         self.kind = mi.UInt32(kind)
         self.inv_area = mi.Float(inv_area)
         self.cone_pdf = mi.Float(cone_pdf)
@@ -110,11 +146,21 @@ class EmitterTable:
         self.has_area = AREA in kind
         self.has_infinite = any(k in (DIRECTIONAL, ENVIRONMENT) for k in kind)
         self.environment = scene.environment()
+        self.bsphere_center, self.bsphere_radius = mi.Point3f(center), mi.Float(radius)
 
     def arrays(self) -> tuple:
         """The table's arrays (the implicit inputs of a frozen kernel that reads it)."""
         return (self.kind, self.inv_area, self.cone_pdf, self.pick_pmf, self.sphere_center,
-                self.sphere_radius, self.sphere_outside2, self.textured)
+                self.sphere_radius, self.sphere_outside2, self.textured, self.bsphere_center,
+                self.bsphere_radius)
+
+    def infinite_ray_origin(self, d: mi.Vector3f, sample: mi.Point2f) -> mi.Point3f:
+        """Where an infinite light's ray along ``d`` starts: a uniform point of the disk of the
+        scene's bounding sphere (``scene_bounding_sphere``) facing ``d``, one radius behind the
+        centre, as Mitsuba's ``sample_ray`` of these lights does with its own sphere."""
+        offset = mi.warp.square_to_uniform_disk_concentric(sample)
+        frame = mi.Frame3f(d)
+        return self.bsphere_center + (frame.s * offset.x + frame.t * offset.y - d) * self.bsphere_radius
 
     @staticmethod
     def _sphere(shape: mi.Shape) -> tuple:
@@ -129,14 +175,6 @@ class EmitterTable:
         eps = float(mi.math.RayEpsilon)
         adjusted = radius * (1.0 + eps if shape.has_flipped_normals() else 1.0 - eps)
         return center, radius, adjusted ** 2
-
-    @staticmethod
-    def _disk_radius(emitter: mi.Emitter, bsphere: mi.ScalarBoundingSphere3f) -> float:
-        # The emitter enlarges the scene's bounding sphere by a small epsilon; a ray sampled at
-        # the disk centre starts exactly one radius away from the sphere centre.
-        ray, _ = emitter.sample_ray(0.0, 0.5, mi.Point2f(0.5), mi.Point2f(0.5))
-        c = mi.Point3f(bsphere.center)
-        return float(dr.norm(ray.o - c)[0])
 
     @staticmethod
     def _index(emitter: mi.EmitterPtr) -> mi.UInt32:

@@ -555,6 +555,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         is_area = kind == AREA
         is_delta = table.is_delta(emitter, True)
         is_finite = table.is_finite(emitter, True)
+        if dr.hint(table.has_infinite, mode="scalar"):
+            # Infinite lights: from the disk of the scene's true bounding sphere, whose weight
+            # is rebuilt below (emitters.py, scene_bounding_sphere).
+            # A sample of its own: Mitsuba's constant light draws its direction from the
+            # position sample as well (reusing it here biased the image by -9% in places).
+            ray.o = dr.select(is_finite, ray.o,
+                              table.infinite_ray_origin(ray.d, sampler.next_2d()))
         # The same position sample reproduces an area light's point, with its normal.
         ps_light, _ = emitter.sample_position(time, position_sample, is_area)
         # sample_ray offsets an area light's origin by Mitsuba's absolute epsilon: start from
@@ -567,11 +574,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         cos_light = dr.select(is_area, dr.abs(dr.dot(ps_light.n, ray.d)), 1.0)
         emission_pdf_w = table.emission_pdf_w(emitter, it_light, ray.d, cos_light, True, ps_light)
         beta = mi.Spectrum(ray_weight) / pick
-        if dr.hint(mi.is_spectral, mode="scalar"):
+        if dr.hint(mi.is_spectral or table.has_infinite, mode="scalar"):
             # sample_ray's weight belongs to the emitter's own wavelength sample (and holds its
             # 1 / pdf(lambda)); the pass shares the sensor's wavelengths: re-evaluate there.
-            beta = self._emitted(table, emitter, kind, ray, ps_light, wavelengths, time) \
+            # An infinite light's weight holds the area of Mitsuba's disk, not of ours.
+            emitted = self._emitted(table, emitter, kind, ray, ps_light, wavelengths, time) \
                 * cos_light / emission_pdf_w
+            beta = emitted if mi.is_spectral else dr.select(is_finite, beta, emitted)
         dVC = dr.select(is_delta, 0.0,
                         self.h(dr.select(is_finite, cos_light, 1.0) / emission_pdf_w))
         dVCM = mi.Float(0.0)  # set at the first hit, where the NEE density of y0 is known
@@ -945,7 +954,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # Visibility is tested here, with the scene-relative ray offset (rays.py).
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(nee), False, nee)
             nee &= ds.pdf > 0
-            nee &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), nee)
+            if dr.hint(table.has_infinite, mode="scalar"):
+                # Toward an infinite light along the direction, unbounded as in Mitsuba's path:
+                # its ds.p lies at its own bounding sphere, which can be inside the scene
+                # (merged shapes, emitters.scene_bounding_sphere; +14% in places).
+                to_light = dr.select(table.is_finite(ds.emitter, nee),
+                                     spawn_ray_to(si, ds.p, self._ray_floor),
+                                     spawn_ray(si, ds.d, self._ray_floor))
+            else:
+                to_light = spawn_ray_to(si, ds.p, self._ray_floor)
+            nee &= ~scene.ray_test(to_light, nee)
             wo = si.to_local(ds.d)
             f, pdf_fwd = bsdf.eval_pdf(ctx, si, wo, nee)
             pdf_rev = reverse_pdf(bsdf, ctx, si, wo, nee)

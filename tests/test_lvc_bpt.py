@@ -562,6 +562,40 @@ def test_infinite_light_matches_path(kind, env_file):
     compare(scene, "path", kind, hide_emitters=True)
 
 
+@pytest.mark.parametrize("kind", ["directional", "constant", "rotated envmap"])
+def test_infinite_light_over_merged_shapes_matches_path(kind, env_file):
+    """Mitsuba 3.9 merges shapes that share a BSDF (here floor and wall) into a mesh whose
+    bounding box is empty: light subpaths from its infinite lights missed them (-44% constant,
+    -82% directional), and its rotated environment map starts its rays off the scene's disk
+    (+15% at 130 degrees). Infinite lights' rays now start from the disk of the scene's true
+    bounding sphere (emitters.scene_bounding_sphere), and NEE toward them is unbounded.
+    The reference is path on the same scene without the merge (a reflectance 1e-4 apart):
+    Mitsuba's own path is 1.8% too bright on the merged one (its NEE shadow rays toward a
+    constant light end at the too-small sphere)."""
+    T = mi.ScalarTransform4f
+    emitter = {
+        "directional": {"type": "directional", "direction": [0.3, -1, -0.4],
+                        "irradiance": {"type": "rgb", "value": [1.5, 1.5, 1.2]}},
+        "constant": {"type": "constant", "radiance": {"type": "rgb", "value": [0.8, 0.9, 1.0]}},
+        "rotated envmap": {"type": "envmap", "filename": env_file,
+                           "to_world": T().rotate([0, 1, 0], 130)},
+    }[kind]
+    scenes = {}
+    for merged in (True, False):
+        scene = open_ground(res=RES, spp=SPP, emitter=emitter)
+        scene["wall"]["bsdf"] = scene["floor"]["bsdf"] if merged else {
+            "type": "diffuse", "reflectance": {"type": "rgb", "value": [0.7, 0.7, 0.7001]}}
+        scenes[merged] = mi.load_dict(scene)
+    assert not all(shape.bbox().valid() for shape in scenes[True].shapes())  # the merge happened
+    assert all(shape.bbox().valid() for shape in scenes[False].shapes())
+    test = render_replicas(scenes[True], load_integrator("lvc_bpt", max_depth=DEPTH,
+                                                         hide_emitters=True), REPLICAS, SPP)
+    ref = render_replicas(scenes[False], load_integrator("path", max_depth=DEPTH,
+                                                         hide_emitters=True), REPLICAS, REF_SPP,
+                          seed=10_000)
+    assert_regions_agree(test, ref, f"merged_{kind.replace(' ', '_')}", max_detectable_rel=0.05)
+
+
 # --- furnaces: the exact image is known ----------------------------------------------------
 def furnace(shape: str, rho: float = 0.5, le: float = 1.0, res: int = 16) -> mi.Scene:
     """A closed diffuse shell of albedo ``rho`` emitting ``le`` inwards, seen from inside."""
