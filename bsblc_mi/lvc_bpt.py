@@ -40,10 +40,11 @@ from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
 from .lobe import EyeLobe
-from .rays import (camera_sees, offset_floor, offset_origin, past_hidden_emitters, spawn_ray,
-                   spawn_ray_to)
+from .rays import (camera_sees, near_clip_point, offset_floor, offset_origin,
+                   past_hidden_emitters, spawn_ray, spawn_ray_to)
 from .search import group_starts
-from .support import check_scene, non_reciprocal_warnings, vertex_layout
+from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
+                      vertex_layout)
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
                            bytes_per_vertex)
 
@@ -180,7 +181,11 @@ def _frozen_method(owner, name: str):
             # Dr.Jit 1.5 cannot record some scenes (a textured area light: "virtual function
             # call involving variable ... no such object instance was found"): trace this
             # kernel every pass instead, which gives the same images.
-            if "recording a frozen function" not in str(error):
+            chain, cause = [], error
+            while cause is not None:
+                chain.append(str(cause))
+                cause = cause.__cause__
+            if not any("recording a frozen function" in message for message in chain):
                 raise
             call.traced = True
             mi.Log(mi.LogLevel.Warn, f"{ref().name}: Dr.Jit could not record the '{name}' "
@@ -353,6 +358,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """Type of the cache's order keys ``class * n_light + path``: 32 bits where they fit."""
         return mi.UInt64 if self._length_classes * n_light >= 2**32 else mi.UInt32
 
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        """Not available: light subpaths and their cache are shared by all pixels of a pass, so
+        this integrator renders whole images (``render``), not one ray at a time."""
+        raise NotImplementedError(
+            f"{self.name} renders whole images (its light vertex cache is shared by all "
+            "pixels), so it cannot be nested in another integrator such as 'aov' or 'moment'; "
+            "render it on its own (strategy_images=true keeps an image per strategy)")
+
     # --- render ------------------------------------------------------------------------------
     def render(self, scene: mi.Scene, sensor=0, seed: int = 0, spp: int = 0, develop: bool = True,
                evaluate: bool = True):
@@ -361,6 +374,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         film = sensor.film()
         if spp == 0:
             spp = sensor.sampler().sample_count()
+        else:  # as Mitsuba's integrators: a later spp=0 render uses this count
+            sensor.sampler().set_sample_count(spp)
         width, height = film.crop_size()
         n_pixels = width * height
         table = EmitterTable(scene)
@@ -380,6 +395,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # through C++ would never be collected; the sensor, held, keeps a new scene at the
             # old one's address from matching.
             self._frozen = {name: _frozen_method(self, name) for name in KERNELS}
+            if has_spectral_response(sensor):
+                # Dr.Jit 1.5 replays such a sensor's kernels with a wrong input layout (and
+                # corrupts it): trace them every pass (same images).
+                for kernel in self._frozen.values():
+                    kernel.traced = True
             self._frozen_for = (id(scene), sensor, table)
         else:
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
@@ -727,13 +747,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         value = v.beta * f * importance * wav_weight * self.weight("light_tracing", w_light, 0.0)
         value = value / self._lp
         active &= dr.any(value != 0)
+        # Camera rays start at the near clip plane: what lies between it and the lens hides
+        # nothing (light tracing was 38% dark behind such an occluder).
+        camera_end = near_clip_point(sensor, ds.p, si.p)
         if self.hide_emitters:
             # The camera sees through emitters (rays.py), so neither their surfaces nor
             # anything they hide from it
             active &= si.emitter(scene) == None  # noqa: E711
-            active &= camera_sees(scene, si, ds.p, self._ray_floor, active)
+            active &= camera_sees(scene, si, camera_end, self._ray_floor, active)
         else:
-            active &= ~scene.ray_test(spawn_ray_to(si, ds.p, self._ray_floor), active)
+            active &= ~scene.ray_test(spawn_ray_to(si, camera_end, self._ray_floor), active)
         value = self.discard_nonfinite(value, active)
         if sensor.film().rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, sensor.film(), ds.uv, value, wavelengths, active)

@@ -79,3 +79,15 @@ def camera_sees(scene: mi.Scene, it: mi.Interaction3f, camera: mi.Point3f, floor
         searching = hit & visible
         ray[searching] = spawn_ray_to(si, camera, floor)
     return visible
+
+
+def near_clip_point(sensor: mi.Sensor, lens: mi.Point3f, p: mi.Point3f) -> mi.Point3f:
+    """Where the segment from ``p`` to the camera's lens point ``lens`` crosses the camera's
+    near clip plane (``near_clip`` along its viewing axis), where Mitsuba's camera rays start:
+    a shadow ray toward the camera ends there."""
+    near = mi.traverse(sensor)["near_clip"]
+    near = float(near if isinstance(near, (int, float)) else dr.ravel(near)[0])
+    axis = mi.Vector3f(dr.normalize(sensor.world_transform() @ mi.Vector3f(0, 0, 1)))
+    d = dr.normalize(p - lens)
+    cos = dr.dot(d, axis)
+    return dr.select(cos > 0, lens + d * (near / cos), lens)

@@ -137,12 +137,31 @@ def non_reciprocal_warnings(scene: mi.Scene, name: str) -> list:
 
 
 def check_sensor(sensor: mi.Sensor, name: str) -> None:
-    """Raises ``UnsupportedSensorError`` for a sensor light tracing cannot connect to."""
+    """Raises ``UnsupportedSensorError`` for a sensor light tracing cannot connect to, or with a
+    film other than ``hdrfilm`` (``specfilm``'s image blocks take its own channels)."""
+    if sensor.film().class_name() != "HDRFilm":
+        raise UnsupportedSensorError(
+            f"{name}: the film '{sensor.film().class_name()}' is not supported (its image "
+            "blocks are not RGB/spectral ones); use an 'hdrfilm' (any pixel_format)")
     if sensor.class_name() not in SUPPORTED_SENSORS:
         raise UnsupportedSensorError(
             f"{name}: the sensor '{sensor.class_name()}' is not supported: light tracing "
             "connects cached light vertices to the camera, which needs a camera that can be "
             f"sampled from a point ({', '.join(SUPPORTED_SENSORS.values())})")
+
+
+def has_spectral_response(sensor: mi.Sensor) -> bool:
+    """Whether a sensor samples wavelengths by a spectral response of its own (``srf``, in
+    spectral variants): Mitsuba exposes it only through the wavelengths it samples, which then
+    differ from those of a sensor without one."""
+    if not mi.is_spectral:
+        return False
+    plain = mi.load_dict({"type": "perspective"})
+    it = dr.zeros(mi.SurfaceInteraction3f, 3)
+    u = mi.Float([0.1, 0.5, 0.9])
+    own, _ = sensor.sample_wavelengths(it, u)
+    default, _ = plain.sample_wavelengths(it, u)
+    return bool(dr.any(dr.max(dr.abs(own - default)) > 1e-3)[0])
 
 
 def check_scene(scene: mi.Scene, sensor: mi.Sensor, name: str) -> None:

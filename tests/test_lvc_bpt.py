@@ -445,6 +445,53 @@ def test_wide_filter_edges_match_path(sample_border, technique):
     assert abs(a.mean() - b.mean()) < 5 * se, (a.mean(), b.mean(), se)
 
 
+def test_nesting_in_aov_and_other_films_are_rejected_clearly():
+    """lvc_bpt renders whole images: nested in 'aov' it failed with nanobind's 'pure virtual
+    function'; a specfilm failed inside Dr.Jit."""
+    from bsblc_mi.support import UnsupportedSensorError
+    scene = diffuse_box(res=8, spp=1)
+    nested = {"type": "aov", "aovs": "dd.y:depth", "inner": {"type": "lvc_bpt"}}
+    with pytest.raises(Exception) as caught:
+        mi.render(mi.load_dict(scene), integrator=mi.load_dict(nested), spp=1)
+    messages, error = [], caught.value
+    while error is not None:
+        messages.append(str(error))
+        error = error.__cause__
+    assert any("cannot be nested" in m and "'aov'" in m for m in messages), messages
+    if mi.is_spectral:
+        scene["sensor"]["film"] = {"type": "specfilm", "width": 8, "height": 8,
+                                   "band": {"type": "spectrum", "value": [(400, 1.0), (700, 1.0)]}}
+        with pytest.raises(UnsupportedSensorError, match="'SpecFilm' is not supported.*hdrfilm"):
+            load_integrator("lvc_bpt").render(mi.load_dict(scene), seed=0, spp=1)
+
+
+@pytest.mark.skipif(not mi.is_spectral, reason="a sensor's spectral response needs a spectral variant")
+def test_sensor_with_a_spectral_response_renders():
+    """Dr.Jit 1.5 cannot replay the kernels of a sensor with an 'srf' (it failed on the first
+    render): they are traced every pass."""
+    from bsblc_mi.support import has_spectral_response
+    scene = diffuse_box(res=8, spp=1)
+    scene["sensor"]["srf"] = {"type": "spectrum", "value": [(400, 0.2), (550, 1.0), (700, 0.5)]}
+    scene = mi.load_dict(scene)
+    assert has_spectral_response(scene.sensors()[0])
+    assert not has_spectral_response(mi.load_dict(diffuse_box(res=8, spp=1)).sensors()[0])
+    image = np.asarray(mi.render(scene, integrator=load_integrator("lvc_bpt"), spp=2))
+    assert np.all(np.isfinite(image)) and image.mean() > 0
+
+
+def test_geometry_before_the_near_clip_plane_hides_nothing():
+    """Camera rays start at the near clip plane: a square between it and the pinhole is
+    invisible to path, but blocked light tracing's rays to the camera (the image centre 38%
+    dark)."""
+    T = mi.ScalarTransform4f
+    scene = mi.cornell_box()
+    scene["sensor"]["film"].update(width=RES, height=RES, rfilter={"type": "box"})
+    scene["sensor"]["near_clip"] = 1.5
+    scene["occluder"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                         "to_world": T().translate([0, 0, 3.0]) @ T().scale(0.1)}
+    compare(mi.load_dict(scene), "path", "near_clip_occluder")
+
+
 def lamps_before_a_wall() -> mi.Scene:
     """Two stacked area lights facing a wall, the nearer one with a white BSDF, between it and
     the camera, and a dim constant environment: with hide_emitters the camera sees the wall
