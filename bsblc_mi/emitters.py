@@ -90,7 +90,10 @@ class EmitterTable:
         sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         textured = [0] * size            # 1: an area light with spatially varying radiance
-        center, radius = scene_bounding_sphere(scene)
+        # Only scenes with an infinite light need it (0.13 ms per render call).
+        infinite = any(_KIND_OF_CLASS.get(e.class_name()) in (DIRECTIONAL, ENVIRONMENT)
+                       for e in emitters)
+        center, radius = scene_bounding_sphere(scene) if infinite else ([0.0] * 3, 1.0)
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
             name = e.class_name()
