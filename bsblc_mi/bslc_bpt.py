@@ -18,6 +18,7 @@ from . import light_bvh as _bvh
 from .bslc import LOBES, BSLCTechnique
 from .lobe import EyeLobe
 from .lvc_bpt import STRATEGIES, LVCBPTIntegrator, sum_per_group
+from .rays import scene_bounds
 
 BACKENDS = ("drjit", "native", "auto")
 
@@ -153,7 +154,10 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         if self._c_key != key:
             self._c_adapted = self.initial_c(scene, n_light)
             self.technique.set_c(self._c_adapted)
+            sampler = (scene.sensors()[sensor] if isinstance(sensor, int) else sensor).sampler()
+            count = sampler.sample_count()  # render(spp=...) sets it, as Mitsuba's integrators
             LVCBPTIntegrator.render(self, scene, sensor, seed=_PILOT_SEED, spp=_PILOT_PASSES)
+            sampler.set_sample_count(count)
             self._c_key, self._c_pilot = key, self._c_adapted
         return self._c_pilot
 
@@ -161,8 +165,9 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         """A first ``c`` from the scene scale: with ``|C|`` vertices spread over an area ``A``, a
         lobe integrating to ~1 gathers about ``c |C| / A`` connections [ALGORITHM.md 5]; the
         cache size is guessed as 2 vertices per light path. Later passes adapt ``c``."""
-        extent = scene.bbox().extents()
-        area = 2.0 * float(extent.x * extent.y + extent.y * extent.z + extent.x * extent.z)
+        lo, hi = scene_bounds(scene)
+        extent = hi - lo
+        area = 2.0 * float(extent[0] * extent[1] + extent[1] * extent[2] + extent[0] * extent[2])
         return self.bslc_connections * max(area, 1e-30) / (2.0 * n_light)
 
     def roulette_connections(self, scene, cache, size, eye_records, eye_alpha, eye_ok, pos,

@@ -23,6 +23,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .rays import scene_bounds
+
 # Emitter kinds of the table; anything else is rejected with a clear error.
 AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT = 0, 1, 2, 3, 4
 
@@ -47,22 +49,13 @@ def scene_bounding_sphere(scene: mi.Scene) -> tuple:
     Mitsuba 3.9 merges rectangles (and meshes) that share a BSDF into one mesh whose bounding
     box is empty, so ``scene.bbox()``, and the sphere its infinite lights emit from, leave them
     out: light subpaths from a constant or directional light missed a box's walls (-44% to
-    -100% against ``path``). Meshes are bounded by their vertices here, other shapes by their
-    boxes. (Mitsuba's environment map also places its ray origins wrongly when rotated, +15%:
-    the integrators start those rays themselves, ``infinite_ray_origin``.)"""
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for shape in scene.shapes():
-        params = mi.traverse(shape) if shape.is_mesh() else {}
-        if "vertex_positions" in params:  # (a rectangle is a mesh without this parameter)
-            positions = np.asarray(params["vertex_positions"]).reshape(-1, 3)
-            if len(positions):
-                lo, hi = np.minimum(lo, positions.min(0)), np.maximum(hi, positions.max(0))
-        else:
-            box = shape.bbox()
-            if box.valid():
-                lo, hi = np.minimum(lo, np.asarray(box.min)), np.maximum(hi, np.asarray(box.max))
-    if not np.all(np.isfinite(lo)):
+    -100% against ``path``). ``rays.scene_bounds`` bounds such meshes by their vertices.
+    (Mitsuba's environment map also places its ray origins wrongly when rotated, +15%: the
+    integrators start those rays themselves, ``infinite_ray_origin``.)"""
+    bounds = scene_bounds(scene)
+    if bounds is None:
         return [0.0, 0.0, 0.0], 1.0  # no bounded shape: nothing to light
+    lo, hi = bounds
     center = 0.5 * (lo + hi)
     radius = float(np.linalg.norm(hi - center))
     eps = float(mi.math.RayEpsilon)

@@ -48,16 +48,27 @@ def _profile(rfilter: mi.ReconstructionFilter, pixels: int) -> np.ndarray:
     column, row = index % (pixels * k), index // (pixels * k)
     pos = (mi.Point2f(mi.Float(column), mi.Float(row)) + 0.5) / k
     block.put(pos, [dr.full(mi.Float, 1.0 / (k * k), dr.width(index))])
-    return np.asarray(block.tensor())[border, :, 0].astype(np.float64)
+    profile = np.asarray(block.tensor())[border, :, 0].astype(np.float64)
+    # Exactly 1 beyond the filter's reach of both edges (the atomic sums differ in the last
+    # bits from run to run).
+    inner = np.arange(pixels)
+    profile[(inner >= border) & (inner < pixels - border)] = 1.0
+    return profile
+
+
+_COVERAGE = {}  # (filter, its radius, width, height) -> coverage (one per film set-up)
 
 
 def splat_coverage(film: mi.Film):
     """The coverage ``W[y, x]`` of the crop window's pixels (1 away from the edges, see the
     module note) as an array of shape (height, width, 1), or ``None`` where no correction is
-    needed: a box filter (its footprint is one pixel) or a sample border."""
+    needed: a box filter (its footprint is one pixel) or a sample border. Computed once per
+    filter and crop size (0.1 to 0.3 s at 1920x1080)."""
     rfilter = film.rfilter()
     if rfilter.is_box_filter() or film.sample_border():
         return None
     width, height = film.crop_size()
-    coverage = np.outer(_profile(rfilter, height), _profile(rfilter, width))
-    return coverage[:, :, None]
+    key = (rfilter.class_name(), float(rfilter.radius()), int(width), int(height))
+    if key not in _COVERAGE:
+        _COVERAGE[key] = np.outer(_profile(rfilter, height), _profile(rfilter, width))[:, :, None]
+    return _COVERAGE[key]

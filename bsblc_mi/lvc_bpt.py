@@ -690,9 +690,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             smooth_weight = dr.select(bs.pdf > 0, value / bs.pdf, 0.0)
         else:
             pdf_rev = reverse_pdf(bsdf, ctx, si, bs.wo, smooth)
-            # Where the BSDF's shading normal is si's, the same without a second BSDF call
-            # (0.3 to 0.5 ms of a 5.5 ms light kernel): Veach's correction of the
-            # importance-mode weight (tests: test_adjoint_is_the_importance_mode_value_...).
+            # Where the BSDF's shading normal is si's, Veach's correction of the importance-mode
+            # sample weight: the same value where Mitsuba's sample() agrees with eval() / pdf()
+            # (tests: test_adjoint_is_the_importance_mode_value_...), without a second BSDF
+            # call (0.3 to 0.5 ms of a 5.5 ms light kernel).
             smooth_weight = dr.select(bs.wo.z != 0, bsdf_weight * dr.abs(si.wi.z / bs.wo.z),
                                       0.0) * geometric_ratio(si, wo_world)
         if adjoint:
@@ -835,9 +836,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if "all" in eye_blocks:
             contributions = {"all": contributions["emitter_hit"] + contributions["nee"]
                              + contributions["connection"]}
-        for key, value in contributions.items():
+        for i, (key, value) in enumerate(contributions.items()):
+            # Alpha in one block only: the images are added (develop_blocks).
             eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
-                                alpha=alpha)
+                                alpha=alpha if i == 0 else 0.0)
         if self.technique is not None:
             self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),

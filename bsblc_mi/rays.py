@@ -16,12 +16,31 @@ import math
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
+
+
+def scene_bounds(scene: mi.Scene) -> tuple:
+    """(lo, hi) corners (numpy) of a box around every shape, or ``None`` for a scene without
+    bounded shapes. Mitsuba 3.9 merges shapes that share a BSDF into a mesh whose bounding box
+    is empty, and ``scene.bbox()`` leaves it out: such meshes are bounded by their vertices."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for shape in scene.shapes():
+        box = shape.bbox()
+        if box.valid():
+            lo, hi = np.minimum(lo, np.asarray(box.min)), np.maximum(hi, np.asarray(box.max))
+            continue
+        params = mi.traverse(shape) if shape.is_mesh() else {}
+        if "vertex_positions" in params:
+            positions = np.asarray(params["vertex_positions"]).reshape(-1, 3)
+            if len(positions):
+                lo, hi = np.minimum(lo, positions.min(0)), np.maximum(hi, positions.max(0))
+    return (lo, hi) if np.all(np.isfinite(lo)) else None
 
 
 def offset_floor(scene: mi.Scene) -> float:
     """The offset's scale for points near the origin: ``min(1, largest extent of the scene)``."""
-    bbox = scene.bbox()
-    extent = float(dr.max(bbox.max - bbox.min)) if bbox.valid() else 1.0
+    bounds = scene_bounds(scene)
+    extent = float(np.max(bounds[1] - bounds[0])) if bounds is not None else 1.0
     return min(1.0, extent) if extent > 0 and math.isfinite(extent) else 1.0
 
 

@@ -186,10 +186,11 @@ class VertexCache:
     the order of a per-vertex key (``finish``) so that it does not depend on thread scheduling.
 
     Each vertex is stored packed, its 26 (RGB) or 27 (spectral) words padded to 28 (32 or 36
-    with derivatives), as seven (eight, nine) 4-word packets in one flat array (array of structures): a uniformly drawn vertex is then
-    read by seven packet gathers from two cache lines, where a structure of arrays needs a cache
-    miss per field. Drawing 400 k random vertices of an 80 k-vertex cache took 2.0 ms packed
-    against 14.7 ms as a structure of arrays.
+    with derivatives), as seven (eight, nine) 4-word packets in one flat array (array of
+    structures): a uniformly drawn vertex is then read by that many packet gathers from two (or
+    three) cache lines, where a structure of arrays needs a cache miss per field. Drawing 400 k
+    random vertices of an 80 k-vertex cache took 2.0 ms packed against 14.7 ms as a structure
+    of arrays.
 
     Args:
         capacity: number of vertex slots.

@@ -443,3 +443,15 @@ def test_spectral_variant_smoke_and_agreement():
     assert smoke["eligible"] > 0 and smoke["accepted"] > 0
     assert out["passed"], out["report"]
     assert out["detectable"] < 0.25, out["report"]
+
+
+
+def test_render_without_spp_uses_the_scenes_sample_count():
+    """The automatic c's pilot renders a few passes of its own; the render after it used their
+    count instead of the sensor's, once render(spp=...) set the sampler's count as Mitsuba's
+    integrators do. The sampler keeps the scene's count."""
+    scene = mi.load_file(GLOSSY, res=8, alpha=0.01, max_depth=8, spp=7)
+    integ = mi.load_dict({"type": "bslc_bpt"})
+    mi.render(scene, integrator=integ, seed=1)
+    assert integ.last_stats["passes"] == 7
+    assert scene.sensors()[0].sampler().sample_count() == 7

@@ -423,13 +423,15 @@ def test_crop_window_matches_path(rfilter):
     compare(mi.load_dict(scene), "path", f"crop_{rfilter}", hide_emitters=True)
 
 
-@pytest.mark.parametrize("sample_border", [False, True])
-@pytest.mark.parametrize("technique", ["", "light_tracing"])
+@pytest.mark.parametrize("sample_border,technique", [(False, ""), (False, "light_tracing"),
+                                                     (True, "")])
 def test_wide_filter_edges_match_path(sample_border, technique):
     """The outermost pixel ring with Mitsuba's default gaussian filter: light-tracing splats
     lose the part of their footprint outside the image (border ring 5% dark with MIS, 16%
     with light tracing alone, before film_edges.splat_coverage), and sample_border was
-    ignored (the ring 13% bright against path, which samples the border)."""
+    ignored (the ring 13% bright against path, which samples the border). Light tracing alone
+    cannot cover a sample border (the camera density is 0 there), so only MIS is tested with
+    it."""
     scene = mi.cornell_box()
     scene["sensor"]["film"].update(width=24, height=24, rfilter={"type": "gaussian"},
                                    sample_border=sample_border)
@@ -546,11 +548,15 @@ def test_alpha_is_paths(sky, hide):
         scene["sky"] = {"type": "constant"}
     scene = mi.load_dict(scene)
     alphas = {}
-    for name in ("path", "lvc_bpt"):
-        image = np.asarray(mi.render(scene, integrator=load_integrator(name, hide_emitters=hide),
+    for name, params in (("path", {}), ("lvc_bpt", {}), ("lvc_bpt ", {"strategy_images": True})):
+        image = np.asarray(mi.render(scene, integrator=load_integrator(name.strip(),
+                                                                       hide_emitters=hide,
+                                                                       **params),
                                      spp=4, seed=1))
         assert image.shape[-1] == 4
         alphas[name] = image[..., 3]
+    # strategy images are added: alpha once, not once per strategy
+    np.testing.assert_array_equal(alphas["lvc_bpt "], alphas["lvc_bpt"])
     # background corner, wall, the lamp (in front of the wall), and the image's mean
     for y, x in ((0, 0), (8, 8), (4, 11)):
         assert alphas["lvc_bpt"][y, x] == alphas["path"][y, x], (y, x)
@@ -660,14 +666,18 @@ def furnace(shape: str, rho: float = 0.5, le: float = 1.0, res: int = 16) -> mi.
 
 def check_furnace(shape: str, max_depth: int, replicas: int, spp: int,
                   max_detectable_rel: float = 0.015, **params):
-    """Every pixel sees the shell's emission le, exactly (every camera ray hits it, unweighted),
-    plus its reflected light, exactly le * sum_{k=1}^{m-1} rho^k: the image minus le is tested.
-    (Hidden emitters would hide the whole shell: the camera sees through them, as in path.)"""
+    """Every pixel sees the shell's emission le (every camera ray hits it, unweighted) plus its
+    reflected light, exactly le * sum_{k=1}^{m-1} rho^k: the image minus the same seeds' image
+    at max_depth 1 (the emission alone, with the same samples: in spectral variants its colour
+    varies with the pass's wavelengths) is tested. (Hidden emitters would hide the whole
+    shell: the camera sees through them, as in path.)"""
     rho, le = 0.5, 1.0
     scene = furnace(shape, rho, le)
     exact = le * sum(rho ** k for k in range(1, max_depth))
-    test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=max_depth, **params),
-                           replicas, spp) - le
+    test = (render_replicas(scene, load_integrator("lvc_bpt", max_depth=max_depth, **params),
+                            replicas, spp)
+            - render_replicas(scene, load_integrator("lvc_bpt", max_depth=1, **params),
+                              replicas, spp))
     ref = np.full((2,) + test.shape[1:], exact)  # no noise: Welch's df falls back to K - 1
     return assert_regions_agree(test, ref, f"furnace_{shape}", blocks=(2, 2),
                                 max_detectable_rel=max_detectable_rel)
