@@ -23,7 +23,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .rays import scene_bounds
+from .rays import SCENE_BOUNDS, scene_bounds
 
 # Emitter kinds of the table; anything else is rejected with a clear error.
 AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT = 0, 1, 2, 3, 4
@@ -42,7 +42,7 @@ class UnsupportedEmitterError(ValueError):
     """The scene holds an emitter type whose densities this integrator does not know."""
 
 
-def scene_bounding_sphere(scene: mi.Scene) -> tuple:
+def scene_bounding_sphere(scene: mi.Scene, bounds=SCENE_BOUNDS) -> tuple:
     """(centre, radius) of a sphere around every shape of the scene, slightly enlarged as
     Mitsuba's infinite lights enlarge theirs.
 
@@ -52,7 +52,8 @@ def scene_bounding_sphere(scene: mi.Scene) -> tuple:
     -100% against ``path``). ``rays.scene_bounds`` bounds such meshes by their vertices.
     (Mitsuba's environment map also places its ray origins wrongly when rotated, +15%: the
     integrators start those rays themselves, ``infinite_ray_origin``.)"""
-    bounds = scene_bounds(scene)
+    if bounds is SCENE_BOUNDS:
+        bounds = scene_bounds(scene)
     if bounds is None:
         return [0.0, 0.0, 0.0], 1.0  # no bounded shape: nothing to light
     lo, hi = bounds
@@ -67,9 +68,10 @@ class EmitterTable:
 
     Args:
         scene: the scene whose emitters are tabulated.
+        bounds: its ``rays.scene_bounds``, where the caller has them already.
     """
 
-    def __init__(self, scene: mi.Scene):
+    def __init__(self, scene: mi.Scene, bounds=SCENE_BOUNDS):
         emitters = scene.emitters()
         if not emitters:
             raise ValueError("the scene has no emitter: add a light source (e.g. an area light)")
@@ -83,10 +85,6 @@ class EmitterTable:
         sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         textured = [0] * size            # 1: an area light with spatially varying radiance
-        # Only scenes with an infinite light need it (0.13 ms per render call).
-        infinite = any(_KIND_OF_CLASS.get(e.class_name()) in (DIRECTIONAL, ENVIRONMENT)
-                       for e in emitters)
-        center, radius = scene_bounding_sphere(scene) if infinite else ([0.0] * 3, 1.0)
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
             name = e.class_name()
@@ -126,9 +124,16 @@ class EmitterTable:
                 cutoff = float(dr.ravel(mi.traverse(e)["cutoff_angle"])[0])
                 cos_cutoff = math.cos(math.radians(cutoff))
                 cone_pdf[i] = 1.0 / (2.0 * math.pi * (1.0 - cos_cutoff))
-            elif kind[i] in (DIRECTIONAL, ENVIRONMENT):
-                # Infinite lights emit from a disk of the scene's bounding-sphere radius.
-                inv_area[i] = 1.0 / (math.pi * radius ** 2)
+        self.has_infinite = any(k in (DIRECTIONAL, ENVIRONMENT) for k in kind)
+        # Infinite lights emit from a disk of the scene's bounding-sphere radius (only scenes
+        # with one need the sphere).
+        bsphere_center, bsphere_radius = (scene_bounding_sphere(scene, bounds) if self.has_infinite
+                                          else ([0.0] * 3, 1.0))
+        for i, k in enumerate(kind):
+            if k in (DIRECTIONAL, ENVIRONMENT):
+                inv_area[i] = 1.0 / (math.pi * bsphere_radius ** 2)
+        self.bsphere_center = mi.Point3f(bsphere_center)
+        self.bsphere_radius = mi.Float(bsphere_radius)
         self.kind = mi.UInt32(kind)
         self.inv_area = mi.Float(inv_area)
         self.cone_pdf = mi.Float(cone_pdf)
@@ -140,9 +145,7 @@ class EmitterTable:
         self.textured = mi.UInt32(textured)
         self.has_textured = any(textured)
         self.has_area = AREA in kind
-        self.has_infinite = any(k in (DIRECTIONAL, ENVIRONMENT) for k in kind)
         self.environment = scene.environment()
-        self.bsphere_center, self.bsphere_radius = mi.Point3f(center), mi.Float(radius)
 
     def arrays(self) -> tuple:
         """The table's arrays (the implicit inputs of a frozen kernel that reads it)."""

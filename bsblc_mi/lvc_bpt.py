@@ -41,7 +41,7 @@ from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
 from .lobe import EyeLobe
 from .rays import (camera_sees, near_clip_point, offset_floor, offset_origin,
-                   past_hidden_emitters, spawn_ray, spawn_ray_to)
+                   past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
 from .search import group_starts
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
                       vertex_layout)
@@ -378,8 +378,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             sensor.sampler().set_sample_count(spp)
         width, height = film.crop_size()
         n_pixels = width * height
-        table = EmitterTable(scene)
-        self._ray_floor = offset_floor(scene)
+        bounds = scene_bounds(scene)  # once per call: the ray offsets and the emitter table
+        table = EmitterTable(scene, bounds)
+        self._ray_floor = offset_floor(scene, bounds)
         if (self._frozen_for is None or self._frozen_for[0] != id(scene)
                 or self._frozen_for[1] is not sensor):
             check_scene(scene, sensor, self.name)  # once per scene and sensor, as the recording

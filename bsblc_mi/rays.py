@@ -37,9 +37,14 @@ def scene_bounds(scene: mi.Scene) -> tuple:
     return (lo, hi) if np.all(np.isfinite(lo)) else None
 
 
-def offset_floor(scene: mi.Scene) -> float:
+#: Default of a ``bounds`` argument: compute ``scene_bounds`` (a caller that has them passes them).
+SCENE_BOUNDS = object()
+
+
+def offset_floor(scene: mi.Scene, bounds=SCENE_BOUNDS) -> float:
     """The offset's scale for points near the origin: ``min(1, largest extent of the scene)``."""
-    bounds = scene_bounds(scene)
+    if bounds is SCENE_BOUNDS:
+        bounds = scene_bounds(scene)
     extent = float(np.max(bounds[1] - bounds[0])) if bounds is not None else 1.0
     return min(1.0, extent) if extent > 0 and math.isfinite(extent) else 1.0
 

@@ -311,3 +311,22 @@ def test_textured_area_light_densities_match_its_sampler(shape):
 def test_textured_area_light_on_an_analytic_shape_is_rejected(shape):
     with pytest.raises(UnsupportedEmitterError, match="textured.*use a mesh"):
         EmitterTable(_textured_light_scene(shape))
+
+
+def test_infinite_lights_use_the_scenes_sphere_next_to_a_sphere_light():
+    """A sphere area light's own centre and radius (read for its NEE density) once replaced the
+    scene's bounding sphere that a constant light emits from, when it came first."""
+    from bsblc_mi.emitters import scene_bounding_sphere
+    scene = mi.load_dict({
+        "type": "scene",
+        "lamp": {"type": "sphere", "center": [0.5, 0.5, 0.0], "radius": 0.05,
+                 "emitter": {"type": "area"}},
+        "floor": {"type": "rectangle", "to_world": mi.ScalarTransform4f().scale(3)},
+        "sky": {"type": "constant"}})
+    table = EmitterTable(scene)
+    center, radius = scene_bounding_sphere(scene)
+    assert radius > 4
+    assert float(table.bsphere_radius[0]) == pytest.approx(radius)
+    np.testing.assert_allclose(np.asarray(table.bsphere_center).ravel(), center, atol=1e-6)
+    sky = int(dr.reinterpret_array(mi.UInt32, mi.EmitterPtr(scene.environment()))[0])
+    assert float(table.inv_area[sky]) == pytest.approx(1.0 / (np.pi * radius ** 2))
