@@ -18,9 +18,9 @@ One pass, each stage one vectorized kernel:
    only be discarded (``connectable_counts``).
 
 ``spp`` passes are rendered; the eye block averages them by its weights, the splat block is
-divided by the number of passes. The light and eye kernels take every per-pass value as an
-explicit input so that they run under ``dr.freeze``: traced and recorded once per scene, then
-replayed (``render``, ``_frozen_method``).
+divided by the number of passes. The light, light-tracing and eye kernels (``KERNELS``) take
+every per-pass value as an explicit input so that they run under ``dr.freeze``: traced and
+recorded once per scene, then replayed (``render``, ``_frozen_method``).
 
 Every path of a pass shares one set of wavelengths (in spectral variants), so that eye and light
 subpaths of different pixels can be connected; different passes draw different wavelengths.
@@ -39,6 +39,7 @@ from . import mis as _mis
 from . import rng as _rng
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
+from .film_storage import combined_raw, store_raw
 from .lobe import EyeLobe
 from .rays import (camera_sees, near_clip_point, offset_floor, offset_origin,
                    past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
@@ -151,7 +152,7 @@ def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction
 
 
 #: The kernels that run under ``dr.freeze`` (``LVCBPTIntegrator.render``).
-KERNELS = ("light_subpaths", "eye_subpaths")
+KERNELS = ("light_subpaths", "camera_splats", "eye_subpaths")
 
 
 def _frozen_method(owner, name: str):
@@ -430,22 +431,33 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         stats["nonfinite_samples"] = int(self._nonfinite[0])
         stats["render_s"] = _time.perf_counter() - t0
         self.last_stats = stats
-        return self.develop_blocks(film, eye_blocks, splat_block, spp)
+        image = self.develop_blocks(film, eye_blocks, splat_block, spp)
+        # As Mitsuba's integrators: develop=False leaves the image in the film only.
+        return image if develop else mi.TensorXf()
 
     def develop_blocks(self, film: mi.Film, eye_blocks: dict, splat_block: mi.ImageBlock,
                        passes: int) -> mi.TensorXf:
-        images = {}
+        """Develops the eye blocks and the splat block (over ``passes``, with the edge coverage
+        of film_edges.py) and returns their sum; the film is left holding that sum
+        (film_storage.py), as after a render by any Mitsuba integrator."""
+        images, eye_raws = {}, []
         for key, block in eye_blocks.items():
             film.prepare([])
             film.put_block(block)
             images[key] = film.develop()
+            eye_raws.append(film.develop(raw=True))
         film.prepare([])
         film.put_block(splat_block)
         images["light_tracing"] = film.develop() / passes
+        splat_raw = film.develop(raw=True)
         coverage = splat_coverage(film)
+        width, height = film.crop_size()
+        splat_scale = dr.full(mi.Float, 1.0 / passes, width * height)
         if coverage is not None:  # edge pixels of a wide filter (film_edges.py)
             channels = images["light_tracing"].shape[2]
             images["light_tracing"] /= mi.TensorXf(np.repeat(coverage, channels, axis=2))
+            splat_scale = splat_scale / mi.Float(coverage.ravel())
+        store_raw(film, combined_raw(eye_raws, splat_raw, splat_scale), eye_raws[0].shape[2])
         if self.keep_strategy_images:
             self.strategy_images = {k: mi.TensorXf(v) for k, v in images.items()}
         total = images.pop("light_tracing")
@@ -484,8 +496,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # often (it is re-traced, deterministically, when it overflows).
         self._cache_guess = max(size / n_light * 1.25, 1.0 / n_light)
         stats["cache_vertices"] += size
-        self.connect_to_camera(scene, sensor, cache, size, pass_seed, wavelengths, wav_weight,
-                               time, splat_block, stats)
+        self.connect_to_camera(scene, sensor, table, cache, size, pass_seed, wavelengths,
+                               wav_weight, time, splat_block, stats)
         self.trace_eye_paths(scene, sensor, table, cache, size, n_light, pass_seed, wav_sample,
                              time, eye_blocks, stats)
 
@@ -716,16 +728,42 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         return bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active
 
     # --- 2. light tracing (t = 1) ---------------------------------------------------------
-    def connect_to_camera(self, scene, sensor, cache, size, pass_seed, wavelengths, wav_weight,
-                          time, splat_block, stats) -> None:
+    def connect_to_camera(self, scene, sensor, table, cache, size, pass_seed, wavelengths,
+                          wav_weight, time, splat_block, stats) -> None:
         """Connects every cached vertex to the camera and splats it [ALGORITHM.md 1 step 2]."""
         if size == 0:
             return
-        sampler = mi.load_dict({"type": "independent"})
-        sampler.seed(pass_seed ^ 0x63616D65, size)
-        v = cache.vertices.gather(dr.arange(mi.UInt32, size))
+        # The vertices' indices, an input: the frozen kernel then runs at this pass's size.
+        lanes = dr.arange(mi.UInt32, size)
+        dr.make_opaque(lanes)
+        uv, value, active = self._kernel("camera_splats", table)(
+            scene, sensor, table, cache.vertices, lanes,
+            dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight, float(time),
+            self._lp, self._recording_key())
+        value = self.discard_nonfinite(value, active)
+        if sensor.film().rfilter().class_name() == "BoxFilter":
+            self.splat_in_order(splat_block, sensor.film(), uv, value, wavelengths, active)
+        else:  # atomic adds: the same image up to the order of float additions
+            pos = uv + mi.Vector2f(sensor.film().crop_offset())  # film coordinates
+            splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
+                            alpha=0.0, active=active)
+
+    def camera_splats(self, scene, sensor, table, vertices, lanes, seed, wavelengths, wav_weight,
+                      time, light_per_eye, key):
+        """The light-tracing kernel: the camera connection of the cached vertices ``lanes``
+        (``vertices``, ``PackedVertices``). Every input is an argument (``dr.freeze``; ``key``,
+        see ``_recording_key``, and ``time`` are keys of the recording); one recording serves
+        every cache size, since the kernel's size is that of ``lanes`` and no Python value
+        depends on it (the random numbers are hashes of the lane, not a sampler seeded for a
+        size). The sort of ``splat_in_order`` stays outside: Dr.Jit cannot record sizes that
+        depend on the data. ``table``, the emitter table, brings the kernels' state
+        (``_kernel_state``).
+
+        Returns (film position in the crop window, the splat's value, active)."""
+        v = vertices.gather(lanes)
+        aperture = mi.Point2f(_rng.uniform(seed, lanes, 0, 0), _rng.uniform(seed, lanes, 0, 1))
         si = v.interaction(wavelengths, time)
-        ds, importance = sensor.sample_direction(si, sampler.next_2d())
+        ds, importance = sensor.sample_direction(si, aperture)
         active = (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
         wo = si.to_local(ds.d)
         bsdf = si.bsdf()
@@ -745,9 +783,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             p = tech.prob_at(lobe, si_eye, bsdf, v.previous_vertex(), at_z)
             dVCM = dr.select(at_z, dVCM * (1.0 + tech.split_count(p)), dVCM)
         # The technique's relative count is N / (eye paths per pass) = light_paths [ALGORITHM.md 2].
-        w_light = self.h(camera_pdf_a / self._lp) * (dVCM + v.dVC * self.h(pdf_rev))
+        w_light = self.h(camera_pdf_a / light_per_eye) * (dVCM + v.dVC * self.h(pdf_rev))
         value = v.beta * f * importance * wav_weight * self.weight("light_tracing", w_light, 0.0)
-        value = value / self._lp
+        value = value / light_per_eye
         active &= dr.any(value != 0)
         # Camera rays start at the near clip plane: what lies between it and the lens hides
         # nothing (light tracing was 38% dark behind such an occluder).
@@ -759,13 +797,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             active &= camera_sees(scene, si, camera_end, self._ray_floor, active)
         else:
             active &= ~scene.ray_test(spawn_ray_to(si, camera_end, self._ray_floor), active)
-        value = self.discard_nonfinite(value, active)
-        if sensor.film().rfilter().class_name() == "BoxFilter":
-            self.splat_in_order(splat_block, sensor.film(), ds.uv, value, wavelengths, active)
-        else:  # atomic adds: the same image up to the order of float additions
-            pos = ds.uv + mi.Vector2f(sensor.film().crop_offset())  # film coordinates
-            splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
-                            alpha=0.0, active=active)
+        return ds.uv, dr.select(active, value, 0.0), active
 
     @staticmethod
     def splat_in_order(block: mi.ImageBlock, film: mi.Film, uv: mi.Point2f, value: mi.Spectrum,

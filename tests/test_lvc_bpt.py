@@ -712,6 +712,35 @@ def test_strategy_images_add_up(box_scene):
     np.testing.assert_allclose(plain, image, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("pixel_format, rfilter, crop", [("rgb", "box", False),
+                                                         ("rgba", "gaussian", True),
+                                                         ("luminance", "tent", False)])
+def test_film_holds_the_rendered_image(pixel_format, rfilter, crop):
+    """After a render the film's own development (``film.develop()``, ``bitmap()``,
+    ``write()``) is the returned image, eye samples and light-tracing splats together (the
+    film held the splats alone before), also for films whose storage is in another colour
+    space than their output; ``develop=False`` returns an empty tensor, as Mitsuba's
+    integrators do, and leaves the image in the film."""
+    box = mi.cornell_box()
+    box["sensor"]["film"].update({"width": 24, "height": 20, "pixel_format": pixel_format,
+                                  "rfilter": {"type": rfilter}})
+    if crop:
+        box["sensor"]["film"].update({"crop_offset_x": 3, "crop_offset_y": 5,
+                                      "crop_width": 15, "crop_height": 11})
+    scene = mi.load_dict(box)
+    integ = load_integrator("lvc_bpt", max_depth=DEPTH, strategy_images=True)
+    image = np.asarray(mi.render(scene, integrator=integ, spp=3, seed=1))
+    film = scene.sensors()[0].film()
+    splats = np.asarray(integ.strategy_images["light_tracing"])
+    assert splats.sum() > 0.03 * image[..., :splats.shape[2]].sum()  # the check can bite
+    np.testing.assert_allclose(np.asarray(film.develop()), image, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(film.bitmap()).reshape(image.shape), image,
+                               rtol=1e-5, atol=1e-6)
+    empty = integ.render(scene, seed=1, spp=3, develop=False)
+    assert dr.width(empty) == 0
+    np.testing.assert_allclose(np.asarray(film.develop()), image, rtol=1e-5, atol=1e-6)
+
+
 def test_pixel_sample_positions_stay_in_their_pixel():
     """``pixel + u`` rounds up to the next pixel in float32 for ``u`` within half an ulp of 1;
     the sample would go to its neighbour (two samples there in one pass, added by atomics in
@@ -767,7 +796,7 @@ def render_frozen_and_traced(scenes, spp: int = 4, seed: int = 3):
 
 
 def test_frozen_kernels_match_traced_kernels():
-    """The frozen light and eye kernels replay each pass with its own inputs (seed, cache and
+    """The frozen light, light-tracing and eye kernels replay each pass with its own inputs (seed, cache and
     its size, which differs from pass to pass): bit-identical to tracing them every pass, also
     for a second scene (and a crop window) rendered by the same integrator, and recorded once
     per scene and input layout, not once per pass."""
@@ -784,6 +813,8 @@ def test_frozen_kernels_match_traced_kernels():
     for _ in range(5):  # more passes of the same scene: replayed
         mi.render(scenes[-1], integrator=integ, spp=2, seed=9)
     assert integ._frozen["eye_subpaths"].frozen.n_recordings <= 2
+    # The light-tracing kernel runs at each pass's cache size, from one recording.
+    assert integ._frozen["camera_splats"].frozen.n_recordings <= 2
     # A parameter the kernels read from the integrator is part of the recording's key.
     integ.max_depth = 2
     a = np.asarray(mi.render(scenes[-1], integrator=integ, spp=2, seed=9))
