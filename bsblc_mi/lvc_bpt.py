@@ -731,15 +731,25 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     def connect_to_camera(self, scene, sensor, table, cache, size, pass_seed, wavelengths,
                           wav_weight, time, splat_block, stats) -> None:
         """Connects every cached vertex to the camera and splats it [ALGORITHM.md 1 step 2]."""
-        if size == 0:
-            return
+        if size == 0 or self.debug_technique not in ("", "light_tracing"):
+            return  # (another technique alone: light tracing adds nothing)
         # The vertices' indices, an input: the frozen kernel then runs at this pass's size.
         lanes = dr.arange(mi.UInt32, size)
         dr.make_opaque(lanes)
-        uv, value, active = self._kernel("camera_splats", table)(
-            scene, sensor, table, cache.vertices, lanes,
-            dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight, float(time),
-            self._lp, self._recording_key())
+        args = (scene, sensor, table, cache.vertices, lanes,
+                dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight,
+                float(time), self._lp, self._recording_key())
+        kernel = self._kernel("camera_splats", table)
+        uv, value, active = kernel(*args)
+        if any(dr.width(x) != size for x in (uv, value, active)) and hasattr(kernel, "traced"):
+            # A frozen output that Dr.Jit folded into a constant keeps the size of the pass it
+            # was recorded in (it happened with a technique that made light tracing 0): trace
+            # this kernel from now on, which gives the same images.
+            kernel.traced = True
+            mi.Log(mi.LogLevel.Warn, f"{self.name}: the frozen light-tracing kernel returned "
+                   f"{dr.width(value)} splats for {size} cached vertices; it is traced every "
+                   "pass instead (same images, slower passes)")
+            uv, value, active = kernel(*args)
         value = self.discard_nonfinite(value, active)
         if sensor.film().rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, sensor.film(), uv, value, wavelengths, active)

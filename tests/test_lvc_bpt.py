@@ -824,6 +824,27 @@ def test_frozen_kernels_match_traced_kernels():
     assert np.array_equal(a, b)
 
 
+def test_light_tracing_kernel_is_traced_where_a_replay_would_return_stale_sizes(box_scene):
+    """The frozen light-tracing kernel runs at each pass's cache size; an output that Dr.Jit
+    folds into a constant (here: a light-tracing weight of 0) would keep the size of the pass
+    it was recorded in, and the next pass failed ("operands have incompatible sizes"). Such a
+    replay is detected and the kernel traced from then on: every pass renders, with the images
+    of traced kernels."""
+    def without_light_tracing(integ):
+        weight = integ.weight
+        integ.weight = lambda technique, *args: (0.0 if technique == "light_tracing"
+                                                 else weight(technique, *args))
+        return integ
+    integ = without_light_tracing(load_integrator("lvc_bpt", max_depth=DEPTH))
+    frozen = [np.asarray(mi.render(box_scene, integrator=integ, spp=1, seed=s)) for s in range(5)]
+    assert integ._frozen["camera_splats"].traced
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        traced = [np.asarray(mi.render(box_scene, spp=1, seed=s, integrator=without_light_tracing(
+            load_integrator("lvc_bpt", max_depth=DEPTH)))) for s in range(5)]
+    for a, b in zip(frozen, traced):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("size", [7, 1000, 3 * 2**24 + 1])
 def test_cache_picks_are_uniform(size):
     """The connection's cache index is uniform on [0, |C|) at any cache size: chi-square over
