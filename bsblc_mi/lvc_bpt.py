@@ -308,6 +308,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                              f"{self.strategies()}, got {self.debug_technique!r}")
         self.last_stats = {}
         self._cache_guess = _CACHE_GUESS_PER_PATH
+        self._budget_light_paths = None  # light paths of the last pass the budget limited
         self.technique = None  # the BSLC technique of the current render (bslc_bpt.py)
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
         self._frozen = {}  # kernel name -> its dr.freeze form (render) ...
@@ -514,10 +515,21 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                           * (bytes_per_vertex(self._layout) + 2 * key_bytes + 4 + 16))
         cap = int(self.memory_budget_mb * 2**20 / bytes_per_path)
         cap = round_down_coarse(cap)
-        if cap < wanted:
+        if cap >= wanted:
+            self._budget_light_paths = None
+            return wanted
+        # The count is a key of the frozen kernels' recordings: keep the last pass's while it
+        # fits and uses at least 3/4 of the budget (following the cache size's noise, up to
+        # 19 recordings of 0.5 s each were measured, with Dr.Jit's warnings).
+        last = self._budget_light_paths
+        if last is not None and cap * 3 // 4 <= last <= cap:
+            cap = last
+        else:
             mi.Log(mi.LogLevel.Info, f"{self.name}: {cap} light paths per pass instead of {wanted} "
                    f"to keep the cache within memory_budget_mb = {self.memory_budget_mb:g}")
-        return max(min(wanted, cap), 1)
+        cap = max(cap, 1)
+        self._budget_light_paths = cap
+        return cap
 
     def pass_wavelengths(self, sensor: mi.Sensor, wav_sample: mi.Float):
         """The pass's wavelengths and their sensor weight, the same for every lane."""

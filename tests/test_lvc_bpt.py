@@ -73,6 +73,29 @@ def test_memory_budget_limits_light_paths_and_stays_unbiased():
     compare(scene, "path", "cornell_box_budget", hide_emitters=True, memory_budget_mb=0.05)
 
 
+def test_budget_limited_light_path_count_stays_while_it_fits():
+    """The light-path count is a key of the frozen kernels' recordings: where memory_budget_mb
+    limits it, a pass keeps the last pass's count while that fits the budget and uses at least
+    3/4 of it, instead of following the noise of the cache size (a recording costs about 0.5 s;
+    up to 19 were measured), and gets a smaller one when the cache would exceed the budget."""
+    integ = load_integrator("lvc_bpt", max_depth=DEPTH, memory_budget_mb=0.5)
+    n_pixels = 512 * 512
+    integ._cache_guess = 3.0
+    first = integ.light_path_count(n_pixels)
+    assert 0 < first < n_pixels
+    integ._cache_guess = 3.0 / 1.2  # a smaller cache: the count stays
+    assert integ.light_path_count(n_pixels) == first
+    integ._cache_guess = 3.0 / 2.0  # the count would use less than 3/4 of the budget
+    assert integ.light_path_count(n_pixels) > first
+    integ._cache_guess = 3.0 * 1.2  # the cache would exceed the budget
+    smaller = integ.light_path_count(n_pixels)
+    assert smaller < first
+    integ._cache_guess = 3.0 * 1.1
+    assert integ.light_path_count(n_pixels) == smaller
+    integ._cache_guess = 0.01  # the budget no longer limits
+    assert integ.light_path_count(n_pixels) == n_pixels
+
+
 @pytest.mark.slow
 def test_glass_ggx_matches_path():
     compare(example("glass_ggx"), "path", "glass_ggx", hide_emitters=True,
