@@ -24,10 +24,13 @@ def test_passes_compile_no_new_kernels(params):
     scene = mi.load_file(os.path.join(SCENES, "glossy_caustic.xml"), res=24, alpha=0.01,
                          max_depth=6)
     integ = mi.load_dict(dict(params, max_depth=6))
-    for seed in range(3):  # the first passes record and compile (and size the cache)
-        dr.eval(mi.render(scene, integrator=integ, spp=1, seed=seed))
     sizes, compiled = set(), []
+    # The flag is set for every pass: Dr.Jit's flags are part of a frozen function's key, so
+    # setting it after the first passes would record the kernels again (and compiled kernels
+    # in later passes when Dr.Jit's kernel cache held older ones, seen twice).
     with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+        for seed in range(3):  # the first passes record and compile (and size the cache)
+            dr.eval(mi.render(scene, integrator=integ, spp=1, seed=seed))
         dr.kernel_history()
         for seed in range(3, 9):
             dr.eval(mi.render(scene, integrator=integ, spp=1, seed=seed))
