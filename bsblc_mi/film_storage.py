@@ -33,8 +33,9 @@ def combined_raw(eye_raws: list, splat_raw: mi.TensorXf, splat_scale: mi.Float) 
     eye = eye_raws[0].array
     for raw in eye_raws[1:]:
         eye = eye + raw.array
-    # Where no eye sample fell the film develops the splats alone (weight 0 counts as 1).
-    scale = dr.gather(mi.Float, splat_scale, pixel) * dr.select(weight > 0, weight, 1.0)
+    # The film divides by any weight but 0, which it takes as 1 (no eye sample fell there); a
+    # filter with negative lobes (lanczos) gives negative weights at low sample counts.
+    scale = dr.gather(mi.Float, splat_scale, pixel) * dr.select(weight != 0, weight, 1.0)
     return dr.select(channel == channels - 1, weight, eye + scale * splat_raw.array)
 
 

@@ -47,7 +47,7 @@ from .search import group_starts
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
                       vertex_layout)
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
-                           bytes_per_vertex)
+                           bytes_per_vertex, round_down_coarse, round_up_coarse)
 
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
 STRATEGIES = ("emitter_hit", "nee", "connection", "light_tracing")
@@ -201,18 +201,11 @@ def _frozen_method(owner, name: str):
     return call
 
 
-def round_up_coarse(n: int) -> int:
-    """``n`` rounded up to 4 significant bits (at most 12.5% more): the cache capacity and the
-    light-path count are keys of the frozen kernels' recordings, and a value that changed every
-    pass would record them again every pass."""
-    shift = max(n.bit_length() - 4, 0)
-    return -(-n >> shift) << shift
-
-
-def round_down_coarse(n: int) -> int:
-    """``n`` rounded down to 4 significant bits (see ``round_up_coarse``)."""
-    shift = max(n.bit_length() - 4, 0)
-    return n >> shift << shift
+def splat_launch_width(size: int) -> int:
+    """Lanes of the light-tracing kernel for a cache of ``size`` vertices: the size rounded up
+    as the cache's order is (``round_up_coarse``), so that its inputs' widths, which Dr.Jit's
+    recordings depend on, change only between coarse classes."""
+    return round_up_coarse(size)
 
 
 class EyePassInputs:
@@ -518,9 +511,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if cap >= wanted:
             self._budget_light_paths = None
             return wanted
-        # The count is a key of the frozen kernels' recordings: keep the last pass's while it
-        # fits and uses at least 3/4 of the budget (following the cache size's noise, up to
-        # 19 recordings of 0.5 s each were measured, with Dr.Jit's warnings).
+        # The count is a key of the frozen light-subpath kernel's recordings: keep the last
+        # pass's while it fits and uses at least 3/4 of the budget (following the cache size's
+        # noise it recorded up to 11 times in 8 renders, with Dr.Jit's warnings).
         last = self._budget_light_paths
         if last is not None and cap * 3 // 4 <= last <= cap:
             cap = last
@@ -745,22 +738,24 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         """Connects every cached vertex to the camera and splats it [ALGORITHM.md 1 step 2]."""
         if size == 0 or self.debug_technique not in ("", "light_tracing"):
             return  # (another technique alone: light tracing adds nothing)
-        # The vertices' indices, an input: the frozen kernel then runs at this pass's size.
-        lanes = dr.arange(mi.UInt32, size)
+        # The vertices' indices, an input: the frozen kernel runs at its width, past the size
+        # masked.
+        lanes = dr.arange(mi.UInt32, splat_launch_width(size))
         dr.make_opaque(lanes)
-        args = (scene, sensor, table, cache.vertices, lanes,
+        args = (scene, sensor, table, cache.vertices, lanes, dr.opaque(mi.UInt32, size),
                 dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight,
                 float(time), self._lp, self._recording_key())
         kernel = self._kernel("camera_splats", table)
         uv, value, active = kernel(*args)
-        if any(dr.width(x) != size for x in (uv, value, active)) and hasattr(kernel, "traced"):
+        widths = {dr.width(c) for x in (uv, value) for c in x} | {dr.width(active)}
+        if widths != {dr.width(lanes)} and hasattr(kernel, "traced"):
             # A frozen output that Dr.Jit folded into a constant keeps the size of the pass it
             # was recorded in (it happened with a technique that made light tracing 0): trace
             # this kernel from now on, which gives the same images.
             kernel.traced = True
             mi.Log(mi.LogLevel.Warn, f"{self.name}: the frozen light-tracing kernel returned "
-                   f"{dr.width(value)} splats for {size} cached vertices; it is traced every "
-                   "pass instead (same images, slower passes)")
+                   f"splats of widths {sorted(widths)} for {dr.width(lanes)} lanes; it is traced "
+                   "every pass instead (same images, slower passes)")
             uv, value, active = kernel(*args)
         value = self.discard_nonfinite(value, active)
         if sensor.film().rfilter().class_name() == "BoxFilter":
@@ -770,23 +765,24 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
                             alpha=0.0, active=active)
 
-    def camera_splats(self, scene, sensor, table, vertices, lanes, seed, wavelengths, wav_weight,
-                      time, light_per_eye, key):
+    def camera_splats(self, scene, sensor, table, vertices, lanes, size, seed, wavelengths,
+                      wav_weight, time, light_per_eye, key):
         """The light-tracing kernel: the camera connection of the cached vertices ``lanes``
-        (``vertices``, ``PackedVertices``). Every input is an argument (``dr.freeze``; ``key``,
-        see ``_recording_key``, and ``time`` are keys of the recording); one recording serves
-        every cache size, since the kernel's size is that of ``lanes`` and no Python value
-        depends on it (the random numbers are hashes of the lane, not a sampler seeded for a
-        size). The sort of ``splat_in_order`` stays outside: Dr.Jit cannot record sizes that
-        depend on the data. ``table``, the emitter table, brings the kernels' state
-        (``_kernel_state``).
+        below ``size`` (``vertices``, ``PackedVertices``). Every input is an argument
+        (``dr.freeze``; ``key``, see ``_recording_key``, and ``time`` are keys of the
+        recording); a recording serves every cache size of its width class, since the kernel's
+        size is that of ``lanes`` and no Python value depends on it (the random numbers are
+        hashes of the lane, not a sampler seeded for a size). The sort of ``splat_in_order``
+        stays outside: Dr.Jit cannot record sizes that depend on the data. ``table``, the
+        emitter table, brings the kernels' state (``_kernel_state``).
 
         Returns (film position in the crop window, the splat's value, active)."""
-        v = vertices.gather(lanes)
+        in_cache = lanes < size
+        v = vertices.gather(lanes, in_cache)
         aperture = mi.Point2f(_rng.uniform(seed, lanes, 0, 0), _rng.uniform(seed, lanes, 0, 1))
         si = v.interaction(wavelengths, time)
-        ds, importance = sensor.sample_direction(si, aperture)
-        active = (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
+        ds, importance = sensor.sample_direction(si, aperture, in_cache)
+        active = in_cache & (ds.pdf > 0) & (v.path_length + 1 <= self._depth_limit)
         wo = si.to_local(ds.d)
         bsdf = si.bsdf()
         f, pdf_rev = adjoint_eval(bsdf, si, wo, ds.d, active)
@@ -939,7 +935,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # The sensor samples the crop window: positions relative to it (pos is in the film).
         crop_pos = (pos - mi.Vector2f(offset_x, offset_y)) / mi.Vector2f(crop_w, crop_h)
         ray, ray_weight = sensor.sample_ray(time, inputs.wav_sample, crop_pos, aperture)
-        wavelengths = ray.wavelengths
+        # A copy: the masked assignments of past_hidden_emitters update the ray's arrays in
+        # place, and would widen these shared wavelengths to one per pixel (spectral bslc_bpt
+        # with hide_emitters then failed in the roulette).
+        wavelengths = type(ray.wavelengths)(ray.wavelengths)
         if dr.hint(self.hide_emitters, mode="scalar"):
             ray = past_hidden_emitters(scene, ray, self._ray_floor)  # as Mitsuba's path (rays.py)
         last_class = self._length_classes - 1

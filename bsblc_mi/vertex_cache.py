@@ -141,6 +141,21 @@ def bytes_per_vertex(layout=LightVertices) -> int:
     return 4 * _words(layout)
 
 
+def round_up_coarse(n: int) -> int:
+    """``n`` rounded up to 4 significant bits (at most 12.5% more): the cache capacity, the
+    light-path count and the width of the cache's order are keys of the frozen kernels'
+    recordings (Dr.Jit also records again where inputs of equal width change), and a value
+    that changed every pass would record them again every pass."""
+    shift = max(n.bit_length() - 4, 0)
+    return -(-n >> shift) << shift
+
+
+def round_down_coarse(n: int) -> int:
+    """``n`` rounded down to 4 significant bits (see ``round_up_coarse``)."""
+    shift = max(n.bit_length() - 4, 0)
+    return n >> shift << shift
+
+
 class PackedVertices:
     """The cache's vertices, packed (see ``VertexCache``), in key order (``VertexCache.finish``):
     a Dr.Jit PyTree, so that frozen kernels (``dr.freeze``) take it as an input.
@@ -251,8 +266,13 @@ class VertexCache:
         size = int(self.counter[0])
         if 0 < size <= self.capacity:
             keys = dr.gather(type(self.keys), self.keys, dr.arange(mi.UInt32, size))
-            self.vertices.order = dr.argsort(keys)
-            self._sorted_keys = dr.gather(type(keys), keys, self.vertices.order)
+            order = dr.argsort(keys)
+            self._sorted_keys = dr.gather(type(keys), keys, order)
+            # Padded to a coarse width (its tail repeats the last slot and is never read): the
+            # frozen kernels take the order as an input, and Dr.Jit records them again whenever
+            # its width equals that of another input (a mesh's buffers, say) and did not before.
+            padded = dr.minimum(dr.arange(mi.UInt32, round_up_coarse(size)), size - 1)
+            self.vertices.order = dr.gather(mi.UInt32, order, padded)
             dr.eval(self.vertices.order, self._sorted_keys)
         self.keys = None
         self.size = size

@@ -446,6 +446,33 @@ def test_spectral_variant_smoke_and_agreement():
 
 
 
+HIDDEN_EMITTERS_SCRIPT = """
+import sys
+import mitsuba as mi
+mi.set_variant({variant!r})
+import numpy as np
+import bsblc_mi
+scene = mi.load_file({scene!r}, res=16, alpha=0.05, max_depth=6)
+bslc = mi.load_dict({{"type": "bslc_bpt", "hide_emitters": True}})
+image = np.asarray(mi.render(scene, integrator=bslc, seed=1, spp=3))
+assert np.all(np.isfinite(image)) and image.mean() > 0, image.mean()
+assert bslc.last_stats["accepted"] > 0, bslc.last_stats
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_rgb", "llvm_ad_spectral"])
+def test_hidden_emitters_render_in_every_variant(variant):
+    """bslc_bpt with hide_emitters (in a subprocess per variant). In spectral variants the
+    restart of camera rays behind hidden emitters widened the pass's shared wavelengths, which
+    the eye kernel returns, to one per pixel, and the roulette's BSDF calls failed ("incompatible
+    sizes")."""
+    script = HIDDEN_EMITTERS_SCRIPT.format(variant=variant, scene=os.path.abspath(GLOSSY))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-4000:]
+
+
 def test_render_without_spp_uses_the_scenes_sample_count():
     """The automatic c's pilot renders a few passes of its own; the render after it used their
     count instead of the sensor's, once render(spp=...) set the sampler's count as Mitsuba's

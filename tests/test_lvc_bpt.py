@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import bsblc_mi  # noqa: F401  (registers lvc_bpt)
+from bsblc_mi import lvc_bpt as lvc_bpt_module
 from bsblc_mi.lvc_bpt import LVCBPTIntegrator
 
 from _stats import (assert_regions_agree, diffuse_box, load_integrator, open_ground,
@@ -76,8 +77,8 @@ def test_memory_budget_limits_light_paths_and_stays_unbiased():
 def test_budget_limited_light_path_count_stays_while_it_fits():
     """The light-path count is a key of the frozen kernels' recordings: where memory_budget_mb
     limits it, a pass keeps the last pass's count while that fits the budget and uses at least
-    3/4 of it, instead of following the noise of the cache size (a recording costs about 0.5 s;
-    up to 19 were measured), and gets a smaller one when the cache would exceed the budget."""
+    3/4 of it, instead of following the noise of the cache size (the light kernel recorded up
+    to 11 times in 8 renders), and gets a smaller one when the cache would exceed the budget."""
     integ = load_integrator("lvc_bpt", max_depth=DEPTH, memory_budget_mb=0.5)
     n_pixels = 512 * 512
     integ._cache_guess = 3.0
@@ -735,14 +736,16 @@ def test_strategy_images_add_up(box_scene):
     np.testing.assert_allclose(plain, image, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("pixel_format, rfilter, crop", [("rgb", "box", False),
-                                                         ("rgba", "gaussian", True),
-                                                         ("luminance", "tent", False)])
-def test_film_holds_the_rendered_image(pixel_format, rfilter, crop):
+@pytest.mark.parametrize("pixel_format, rfilter, crop, spp", [("rgb", "box", False, 3),
+                                                              ("rgba", "gaussian", True, 3),
+                                                              ("luminance", "tent", False, 3),
+                                                              ("rgb", "lanczos", False, 1)])
+def test_film_holds_the_rendered_image(pixel_format, rfilter, crop, spp):
     """After a render the film's own development (``film.develop()``, ``bitmap()``,
     ``write()``) is the returned image, eye samples and light-tracing splats together (the
     film held the splats alone before), also for films whose storage is in another colour
-    space than their output; ``develop=False`` returns an empty tensor, as Mitsuba's
+    space than their output, and for pixels whose weights a filter's negative lobes made
+    negative (lanczos at 1 spp); ``develop=False`` returns an empty tensor, as Mitsuba's
     integrators do, and leaves the image in the film."""
     box = mi.cornell_box()
     box["sensor"]["film"].update({"width": 24, "height": 20, "pixel_format": pixel_format,
@@ -752,14 +755,16 @@ def test_film_holds_the_rendered_image(pixel_format, rfilter, crop):
                                       "crop_width": 15, "crop_height": 11})
     scene = mi.load_dict(box)
     integ = load_integrator("lvc_bpt", max_depth=DEPTH, strategy_images=True)
-    image = np.asarray(mi.render(scene, integrator=integ, spp=3, seed=1))
+    image = np.asarray(mi.render(scene, integrator=integ, spp=spp, seed=1))
     film = scene.sensors()[0].film()
+    if rfilter == "lanczos":  # the case can bite: some eye weights are negative
+        assert np.any(np.asarray(film.develop(raw=True))[..., -1] < 0)
     splats = np.asarray(integ.strategy_images["light_tracing"])
     assert splats.sum() > 0.03 * image[..., :splats.shape[2]].sum()  # the check can bite
     np.testing.assert_allclose(np.asarray(film.develop()), image, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(film.bitmap()).reshape(image.shape), image,
                                rtol=1e-5, atol=1e-6)
-    empty = integ.render(scene, seed=1, spp=3, develop=False)
+    empty = integ.render(scene, seed=1, spp=spp, develop=False)
     assert dr.width(empty) == 0
     np.testing.assert_allclose(np.asarray(film.develop()), image, rtol=1e-5, atol=1e-6)
 
@@ -819,8 +824,9 @@ def render_frozen_and_traced(scenes, spp: int = 4, seed: int = 3):
 
 
 def test_frozen_kernels_match_traced_kernels():
-    """The frozen light, light-tracing and eye kernels replay each pass with its own inputs (seed, cache and
-    its size, which differs from pass to pass): bit-identical to tracing them every pass, also
+    """The frozen light, light-tracing and eye kernels replay each pass with its own inputs
+    (seed, cache and its size, which differs from pass to pass): bit-identical to tracing them
+    every pass, also
     for a second scene (and a crop window) rendered by the same integrator, and recorded once
     per scene and input layout, not once per pass."""
     box = mi.cornell_box()
@@ -832,12 +838,14 @@ def test_frozen_kernels_match_traced_kernels():
     for a, b in zip(with_freezing, traced):
         assert a.shape == b.shape and np.array_equal(a, b), float(np.abs(a - b).max())
     for kernel in integ._frozen.values():
-        assert 1 <= kernel.frozen.n_recordings <= 2  # the last scene's; 2: the first pass's layout
+        assert not kernel.traced  # frozen, not fallen back to tracing
+        assert 1 <= kernel.frozen.n_recordings <= 2  # the last scene's (see below)
     for _ in range(5):  # more passes of the same scene: replayed
         mi.render(scenes[-1], integrator=integ, spp=2, seed=9)
-    assert integ._frozen["eye_subpaths"].frozen.n_recordings <= 2
-    # The light-tracing kernel runs at each pass's cache size, from one recording.
-    assert integ._frozen["camera_splats"].frozen.n_recordings <= 2
+    # Recorded at most twice (the scene's first render, and once more in its next render),
+    # not once per pass. The light-tracing kernel runs at each pass's cache size.
+    for kernel in integ._frozen.values():
+        assert not kernel.traced and kernel.frozen.n_recordings <= 2
     # A parameter the kernels read from the integrator is part of the recording's key.
     integ.max_depth = 2
     a = np.asarray(mi.render(scenes[-1], integrator=integ, spp=2, seed=9))
@@ -847,12 +855,15 @@ def test_frozen_kernels_match_traced_kernels():
     assert np.array_equal(a, b)
 
 
-def test_light_tracing_kernel_is_traced_where_a_replay_would_return_stale_sizes(box_scene):
-    """The frozen light-tracing kernel runs at each pass's cache size; an output that Dr.Jit
-    folds into a constant (here: a light-tracing weight of 0) would keep the size of the pass
+def test_light_tracing_kernel_is_traced_where_a_replay_would_return_stale_sizes(box_scene,
+                                                                              monkeypatch):
+    """The frozen light-tracing kernel runs at the width of each pass's cache (rounded to a
+    coarse class; here the exact size, so that every pass has its own); an output that Dr.Jit
+    folds into a constant (here: a light-tracing weight of 0) would keep the width of the pass
     it was recorded in, and the next pass failed ("operands have incompatible sizes"). Such a
     replay is detected and the kernel traced from then on: every pass renders, with the images
     of traced kernels."""
+    monkeypatch.setattr(lvc_bpt_module, "splat_launch_width", lambda size: size)
     def without_light_tracing(integ):
         weight = integ.weight
         integ.weight = lambda technique, *args: (0.0 if technique == "light_tracing"

@@ -15,7 +15,7 @@ and x2 is a surface, has density ``N P(x1, x2) p_{k-1,2}`` [ALGORITHM.md 6]; its
 Under test: the recursion as lvc_bpt.py computes it (``RecursiveMIS`` of test_mis.py, which
 restates the kernels' dVCM / dVC updates line by line) with the three patches of ALGORITHM.md 6
 restated from lvc_bpt.py's kernels (Patch 1 in the eye loop, Patch 2 in ``connect``, Patch 3 in
-``connect_to_camera``) and the BSLC weight ``h(N P) / (1 + w_light + w_camera + h(N P))``;
+``camera_splats``) and the BSLC weight ``h(N P) / (1 + w_light + w_camera + h(N P))``;
 ``LVCBPTIntegrator.connect`` itself is also checked for Patch 2 and the BSLC weight.
 ``test_dropping_a_patch_breaks_the_sum`` shows that each patch is needed (the check can fail).
 """
@@ -185,7 +185,7 @@ class BSLCRecursiveMIS(RecursiveMIS):
     def light_tracing_dVCM(self, y, bsdf, to_cam, wo, dVCM, paths):
         if 3 not in self.patches or paths is None or paths.k < 3:
             return dVCM
-        # Patch 3 (connect_to_camera): x1 eligible with w' toward the camera, its predecessor x2
+        # Patch 3 (camera_splats): x1 eligible with w' toward the camera, its predecessor x2
         # a surface (path_length > 1).
         tech = self.tech
         si_eye = mi.SurfaceInteraction3f(y)
