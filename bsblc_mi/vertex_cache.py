@@ -271,7 +271,8 @@ class VertexCache:
             # Padded to a coarse width (its tail repeats the last slot and is never read): the
             # frozen kernels take the order as an input, and Dr.Jit records them again whenever
             # its width equals that of another input (a mesh's buffers, say) and did not before.
-            padded = dr.minimum(dr.arange(mi.UInt32, round_up_coarse(size)), size - 1)
+            last = dr.opaque(mi.UInt32, size - 1)  # (a literal would compile every pass)
+            padded = dr.minimum(dr.arange(mi.UInt32, round_up_coarse(size)), last)
             self.vertices.order = dr.gather(mi.UInt32, order, padded)
             dr.eval(self.vertices.order, self._sorted_keys)
         self.keys = None
