@@ -41,7 +41,7 @@ from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
 from .film_storage import combined_raw, store_raw
 from .lobe import EyeLobe
-from .rays import (camera_sees, near_clip_point, offset_floor, offset_origin,
+from .rays import (camera_sees, emission_origin, near_clip_point, offset_floor,
                    past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
 from .search import group_starts
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
@@ -603,10 +603,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # The same position sample reproduces an area light's point, with its normal.
         ps_light, _ = emitter.sample_position(time, position_sample, is_area)
         # sample_ray offsets an area light's origin by Mitsuba's absolute epsilon: start from
-        # the sampled point with the scene-relative offset instead (rays.py).
+        # the sampled point with a small scene-relative offset instead (rays.py).
         light_p = dr.select(is_area, ps_light.p, ray.o)
-        ray.o = dr.select(is_area, offset_origin(ps_light.p, ps_light.n, ray.d, self._ray_floor),
-                          ray.o)
+        ray.o = dr.select(is_area, emission_origin(ps_light.p, ps_light.n, ray.d,
+                                                   self._ray_floor), ray.o)
         it_light = light_point_interaction(ray, ~is_finite)
         it_light.p = light_p
         cos_light = dr.select(is_area, dr.abs(dr.dot(ps_light.n, ray.d)), 1.0)

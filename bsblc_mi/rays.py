@@ -8,7 +8,7 @@ image changes (MITSUBA_NOTES; tests/test_stress.py). The integrators here spawn 
 offsets as Mitsuba for scenes of unit size and larger, and offsets relative to the scene for
 smaller ones, so a scene scaled by 1e-4 renders the image of the unscaled one. (Area emitters'
 ``sample_ray`` offsets its origin the same absolute way; light subpaths restart it from the
-sampled point, lvc_bpt.py.)
+sampled point with a much smaller offset, ``emission_origin``.)
 """
 from __future__ import annotations
 
@@ -49,11 +49,29 @@ def offset_floor(scene: mi.Scene, bounds=SCENE_BOUNDS) -> float:
     return min(1.0, extent) if extent > 0 and math.isfinite(extent) else 1.0
 
 
-def offset_origin(p: mi.Point3f, n: mi.Normal3f, d: mi.Vector3f, floor: float) -> mi.Point3f:
-    """``p`` moved along the geometric normal ``n`` to the side of ``d``."""
-    mag = (floor + dr.max(dr.abs(p))) * mi.math.RayEpsilon
+def offset_origin(p: mi.Point3f, n: mi.Normal3f, d: mi.Vector3f, floor: float,
+                  epsilon: float = float(mi.math.RayEpsilon)) -> mi.Point3f:
+    """``p`` moved along the geometric normal ``n`` to the side of ``d``, by ``epsilon``
+    relative (Mitsuba's RayEpsilon unless told)."""
+    mag = (floor + dr.max(dr.abs(p))) * epsilon
     mag = dr.mulsign(mag, dr.dot(n, d))
     return dr.fma(mag, n, p)
+
+
+#: Relative offset of a light subpath's first origin: 64 float32 ulps, against Mitsuba's
+#: RayEpsilon of about 1500 (``emission_origin``).
+EMISSION_EPSILON = 2.0 ** -18
+
+
+def emission_origin(p: mi.Point3f, n: mi.Normal3f, d: mi.Vector3f, floor: float) -> mi.Point3f:
+    """The first origin of a light subpath from the point ``p`` of an area light: offset as
+    ``offset_origin`` but by ``EMISSION_EPSILON``. A ray that leaves a light's surface into its
+    emitting side cannot meet that surface again but by rounding, and Mitsuba's offset grows
+    with ``max|p|``: 4.5 cm for a 2-unit box moved to (500, 300, -200), which started the light
+    subpaths below the lamp and left the walls' tops dark to light tracing (-13.5% in the
+    image's corner blocks; -3% and within the noise with this offset; Mitsuba's ``ptracer``
+    shows the same -13.5%)."""
+    return offset_origin(p, n, d, floor, EMISSION_EPSILON)
 
 
 def spawn_ray(it: mi.Interaction3f, d: mi.Vector3f, floor: float) -> mi.Ray3f:

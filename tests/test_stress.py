@@ -220,6 +220,30 @@ def test_scene_scale(kind, s, unscaled):
     assert_paired_agree(scale_images(kind, s), unscaled[kind], f"{kind}_scale_{s:g}")
 
 
+@pytest.mark.slow  # statistical, about 1 min
+def test_light_tracing_far_from_the_origin():
+    """Light tracing alone on a 2-unit box moved to (200, 120, -80), against Mitsuba's ``path``
+    on the box at the origin. Mitsuba's ray offsets grow with ``max|p|`` (2 cm there); light
+    subpaths that started that far from the lamp left the walls' tops dark (-2.2% and -2.7% in
+    the corner blocks, +3.3% two rows below; -13.5% at (500, 300, -200)). They now start with
+    a small offset (rays.emission_origin)."""
+    from _stats import compare_regions, diffuse_box, render_replicas
+    box = diffuse_box(res=32, spp=4)
+    moved = dict(box)
+    shift = mi.ScalarTransform4f().translate([200.0, 120.0, -80.0])
+    for key, value in box.items():
+        if isinstance(value, dict) and "to_world" in value:
+            moved[key] = dict(value, to_world=shift @ value["to_world"])
+    ref = render_replicas(mi.load_dict(box), mi.load_dict({"type": "path", "max_depth": 5}),
+                          8, 512, seed=5000)
+    test = render_replicas(mi.load_dict(moved), integrator("lvc_bpt", max_depth=5,
+                                                           debug_technique="light_tracing"),
+                           8, 256, seed=0)
+    result = compare_regions(test, ref, (4, 4))
+    assert result.passed, result.report()
+    assert result.min_detectable_rel < 0.04, result.report()
+
+
 # ------------------------------------------------------------------------------------------------
 # Coincident vertices, degenerate geometry, enclosed lights, radiance extremes
 
