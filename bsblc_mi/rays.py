@@ -58,8 +58,8 @@ def offset_origin(p: mi.Point3f, n: mi.Normal3f, d: mi.Vector3f, floor: float,
     return dr.fma(mag, n, p)
 
 
-#: Relative offset of a light subpath's first origin: 2^-18, 32 to 64 float32 ulps, against Mitsuba's
-#: RayEpsilon of about 1500 (``emission_origin``).
+#: Relative offset of a light subpath's first origin: 2^-18, 32 to 64 float32 ulps, against
+#: 750 to 1500 for Mitsuba's RayEpsilon (``emission_origin``).
 EMISSION_EPSILON = 2.0 ** -18
 
 
