@@ -420,6 +420,76 @@ def test_bsdf_matches_path(case):
             spp=4 * SPP if noisy else SPP, ref_spp=4 * REF_SPP if noisy else REF_SPP)
 
 
+def _feature_cases() -> dict:
+    """Scene features a helper session found to agree with ``path`` in the eighth session (not
+    covered elsewhere), kept as regression tests: each a change to the diffuse box."""
+    T = mi.ScalarTransform4f
+    lamp = {"type": "area", "radiance": {"type": "rgb", "value": [18.4, 15.6, 8.0]}}
+    black = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0, 0, 0]}}
+    rng = np.random.default_rng(2)
+    texture = {"type": "bitmap", "bitmap": mi.Bitmap(rng.random((8, 8, 3)).astype(np.float32))}
+
+    def disk(box):
+        box["light"] = {"type": "disk", "to_world": T().translate([0, 0.99, 0])
+                        .rotate([1, 0, 0], 90).scale(0.4), "bsdf": black, "emitter": lamp}
+
+    def cylinder(box):
+        box["light"] = {"type": "cylinder", "radius": 0.08, "p0": [-0.5, 0.8, 0],
+                        "p1": [0.5, 0.8, 0], "bsdf": black, "emitter": lamp}
+
+    def weighted_lights(box):
+        box["light"]["emitter"] = dict(lamp, sampling_weight=5.0)
+        box["lamp2"] = {"type": "rectangle", "to_world": T().translate([-0.6, 0.99, 0.4])
+                        .rotate([1, 0, 0], 90).scale(0.15), "bsdf": black,
+                        "emitter": dict(lamp, sampling_weight=0.3)}
+
+    def mask(box):
+        box["back"]["bsdf"] = {"type": "mask", "opacity": 0.5, "bsdf": box["back"]["bsdf"]}
+
+    def null_surface(box):
+        box["veil"] = {"type": "rectangle", "to_world": T().translate([0, 0, 2.0]).scale(0.6),
+                       "bsdf": {"type": "null"}}
+
+    def textured_conductor(box):
+        box["floor"]["bsdf"] = {"type": "conductor", "specular_reflectance": texture}
+
+    def lanczos(box):
+        box["sensor"]["film"]["rfilter"] = {"type": "lanczos"}
+
+    def fov_axis(box):
+        box["sensor"].update(fov_axis="y")
+        box["sensor"]["film"].update(width=40, height=24)
+
+    return {"disk light": disk, "cylinder light": cylinder, "weighted lights": weighted_lights,
+            "mask": mask, "null surface": null_surface, "textured conductor": textured_conductor,
+            "lanczos filter": lanczos, "fov_axis y": fov_axis}
+
+
+#: Features whose reference is Mitsuba's ptracer: its path renders a directly seen mask
+#: surface with the opacity applied twice (with direct light alone, a wall of opacity 0.5 at
+#: 0.25 of the unmasked wall's radiance instead of 0.5; ptracer and lvc_bpt give 0.5). With
+#: the emitters shown: ptracer renders hidden emitters black where path and lvc_bpt show what
+#: lies behind them.
+_PTRACER_FEATURES = ("mask",)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(_feature_cases()))
+def test_scene_feature_matches_path(case):
+    box = diffuse_box(res=RES, spp=SPP, light_size=0.5)
+    _feature_cases()[case](box)
+    ptracer = case in _PTRACER_FEATURES
+    compare(mi.load_dict(box), "ptracer" if ptracer else "path",
+            f"feature_{case.replace(' ', '_')}", hide_emitters=not ptracer)
+
+
+def test_unlimited_depth_in_a_closed_box_matches_path():
+    """max_depth -1 (no depth limit: the connections draw from the whole cache, Russian
+    roulette ends the paths) in a closed box, where paths are long."""
+    scene = mi.load_dict(diffuse_box(res=16, spp=SPP, closed=True))
+    compare(scene, "path", "closed_box_unlimited", max_depth=-1, spp=SPP, ref_spp=REF_SPP)
+
+
 def test_instanced_shapes_match_path():
     """Three instances of a shape group (rough plastic cubes, rotated): cached vertices keep
     world-space frames and the instanced shape's BSDF."""
