@@ -431,33 +431,41 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     def develop_blocks(self, film: mi.Film, eye_blocks: dict, splat_block: mi.ImageBlock,
                        passes: int) -> mi.TensorXf:
-        """Develops the eye blocks and the splat block (over ``passes``, with the edge coverage
-        of film_edges.py) and returns their sum; the film is left holding that sum
-        (film_storage.py), as after a render by any Mitsuba integrator."""
-        images, eye_raws = {}, []
-        for key, block in eye_blocks.items():
+        """Puts the eye blocks and the splat block (over ``passes``, with the edge coverage of
+        film_edges.py) into the film's storage (film_storage.py), as after a render by any
+        Mitsuba integrator, and returns the film's developed image."""
+        def raw(block):
             film.prepare([])
             film.put_block(block)
-            images[key] = film.develop()
-            eye_raws.append(film.develop(raw=True))
-        film.prepare([])
-        film.put_block(splat_block)
-        images["light_tracing"] = film.develop() / passes
-        splat_raw = film.develop(raw=True)
+            return film.develop(raw=True)
+
+        eye_raws = [raw(block) for block in eye_blocks.values()]
+        splat_raw = raw(splat_block)
         coverage = splat_coverage(film)
         width, height = film.crop_size()
         splat_scale = dr.full(mi.Float, 1.0 / passes, width * height)
         if coverage is not None:  # edge pixels of a wide filter (film_edges.py)
+            splat_scale = splat_scale / mi.Float(coverage.ravel())
+        if self.keep_strategy_images:
+            self.strategy_images = self.developed_strategies(film, eye_blocks, splat_block,
+                                                             passes, coverage)
+        store_raw(film, combined_raw(eye_raws, splat_raw, splat_scale), eye_raws[0].shape[2])
+        return film.develop()
+
+    @staticmethod
+    def developed_strategies(film: mi.Film, eye_blocks: dict, splat_block: mi.ImageBlock,
+                             passes: int, coverage) -> dict:
+        """Each strategy's image (``strategy_images``), developed by the film on its own."""
+        images = {}
+        for key, block in list(eye_blocks.items()) + [("light_tracing", splat_block)]:
+            film.prepare([])
+            film.put_block(block)
+            images[key] = film.develop()
+        images["light_tracing"] /= passes
+        if coverage is not None:
             channels = images["light_tracing"].shape[2]
             images["light_tracing"] /= mi.TensorXf(np.repeat(coverage, channels, axis=2))
-            splat_scale = splat_scale / mi.Float(coverage.ravel())
-        store_raw(film, combined_raw(eye_raws, splat_raw, splat_scale), eye_raws[0].shape[2])
-        if self.keep_strategy_images:
-            self.strategy_images = {k: mi.TensorXf(v) for k, v in images.items()}
-        total = images.pop("light_tracing")
-        for img in images.values():
-            total = total + img
-        return total
+        return images
 
     def render_pass(self, scene, sensor, table, pass_seed, wav_sample, eye_blocks, splat_block,
                     stats) -> None:
