@@ -151,12 +151,30 @@ def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction
     return bsdf.pdf(ctx, si_rev, si.wi, active)
 
 
-#: The kernels that run under ``dr.freeze`` (``LVCBPTIntegrator.render``).
-KERNELS = ("light_subpaths", "camera_splats", "eye_subpaths")
+def _stale_splats(args, result) -> bool:
+    """Whether ``camera_splats`` returned arrays of another width than its ``lanes``."""
+    lanes, (uv, value, active) = args[4], result
+    return {dr.width(c) for x in (uv, value) for c in x} | {dr.width(active)} != {dr.width(lanes)}
 
 
-def _frozen_method(owner, name: str):
-    """``owner.<name>`` under ``dr.freeze``, with ``owner._kernel_state`` as its state.
+def _stale_eye_samples(args, result) -> bool:
+    """Whether ``eye_subpaths`` returned samples for another number of pixels than its view's."""
+    view, L_hit = args[5], result[3]
+    return dr.width(L_hit) != view[0] * view[1]
+
+
+#: The kernels that run under ``dr.freeze`` (``LVCBPTIntegrator.render``), each with the test
+#: of a replay whose outputs came back at a stale width (``_frozen_method``) where it has one.
+KERNELS = {"light_subpaths": None, "camera_splats": _stale_splats,
+           "eye_subpaths": _stale_eye_samples}
+
+
+def _frozen_method(owner, name: str, stale=None):
+    """``owner.<name>`` under ``dr.freeze``, with ``owner._kernel_state`` as its state; traced
+    every call instead where Dr.Jit cannot record it or where ``stale(args, result)`` finds a
+    replay's outputs at a width its inputs do not give (Dr.Jit keeps an output it folded into a
+    constant at its recording's width: single-technique renders failed in their third pass),
+    which gives the same images.
 
     The frozen function holds ``owner`` weakly: through a bound method it would hold it in a
     reference cycle, alive with its recordings until a garbage collection (and with them the
@@ -171,31 +189,35 @@ def _frozen_method(owner, name: str):
 
     frozen = dr.freeze(kernel, state_fn=lambda *args: ref()._kernel_state(*args))
 
+    def traced_from_now(args, why: str):
+        call.traced = True
+        mi.Log(mi.LogLevel.Warn, f"{ref().name}: {why} the '{name}' kernel of this scene; it "
+               "is traced every pass instead (same images, slower passes)")
+        return kernel(*args)
+
     def call(*args):
         if call.traced:
             return kernel(*args)
         enabled = gc.isenabled()
         gc.disable()
         try:
-            return frozen(*args)
+            result = frozen(*args)
         except RuntimeError as error:
             # Dr.Jit 1.5 cannot record some scenes (a textured area light: "virtual function
-            # call involving variable ... no such object instance was found"): trace this
-            # kernel every pass instead, which gives the same images.
+            # call involving variable ... no such object instance was found").
             chain, cause = [], error
             while cause is not None:
                 chain.append(str(cause))
                 cause = cause.__cause__
             if not any("recording a frozen function" in message for message in chain):
                 raise
-            call.traced = True
-            mi.Log(mi.LogLevel.Warn, f"{ref().name}: Dr.Jit could not record the '{name}' "
-                   "kernel of this scene; it is traced every pass instead (same images, "
-                   "slower passes)")
-            return kernel(*args)
+            return traced_from_now(args, "Dr.Jit could not record")
         finally:
             if enabled:
                 gc.enable()
+        if stale is not None and stale(args, result):
+            return traced_from_now(args, "a replay returned outputs of a stale width from")
+        return result
     call.frozen = frozen  # n_recordings etc.
     call.traced = False
     return call
@@ -390,7 +412,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # is known by its id, not held: a scene holds its own integrator, and the cycle
             # through C++ would never be collected; the sensor, held, keeps a new scene at the
             # old one's address from matching.
-            self._frozen = {name: _frozen_method(self, name) for name in KERNELS}
+            self._frozen = {name: _frozen_method(self, name, stale)
+                            for name, stale in KERNELS.items()}
             if has_spectral_response(sensor):
                 # Dr.Jit 1.5 replays such a sensor's kernels with a wrong input layout (and
                 # corrupts it): trace them every pass (same images).
@@ -750,21 +773,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         # masked.
         lanes = dr.arange(mi.UInt32, splat_launch_width(size))
         dr.make_opaque(lanes)
-        args = (scene, sensor, table, cache.vertices, lanes, dr.opaque(mi.UInt32, size),
-                dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight,
-                float(time), self._lp, self._recording_key())
-        kernel = self._kernel("camera_splats", table)
-        uv, value, active = kernel(*args)
-        widths = {dr.width(c) for x in (uv, value) for c in x} | {dr.width(active)}
-        if widths != {dr.width(lanes)} and hasattr(kernel, "traced"):
-            # A frozen output that Dr.Jit folded into a constant keeps the size of the pass it
-            # was recorded in (it happened with a technique that made light tracing 0): trace
-            # this kernel from now on, which gives the same images.
-            kernel.traced = True
-            mi.Log(mi.LogLevel.Warn, f"{self.name}: the frozen light-tracing kernel returned "
-                   f"splats of widths {sorted(widths)} for {dr.width(lanes)} lanes; it is traced "
-                   "every pass instead (same images, slower passes)")
-            uv, value, active = kernel(*args)
+        uv, value, active = self._kernel("camera_splats", table)(
+            scene, sensor, table, cache.vertices, lanes, dr.opaque(mi.UInt32, size),
+            dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight, float(time),
+            self._lp, self._recording_key())
         value = self.discard_nonfinite(value, active)
         if sensor.film().rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, sensor.film(), uv, value, wavelengths, active)
@@ -880,12 +892,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                                                                table)(
             scene, sensor, table, cache.vertices, inputs, view, float(time),
             self._recording_key())
-        if dr.width(L_hit) != view[0] * view[1]:  # a replay with a wrong launch size (dr.freeze)
-            raise RuntimeError(
-                f"{self.name}: the frozen eye kernel returned {dr.width(L_hit)} samples for "
-                f"{view[0] * view[1]} pixels; render with dr.set_flag(dr.JitFlag.KernelFreezing, "
-                "False) and report the scene")
-
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
         for key, value in contributions.items():
             contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
