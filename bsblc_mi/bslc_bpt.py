@@ -131,7 +131,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         sensor_obj = scene.sensors()[sensor] if isinstance(sensor, int) else sensor
         width, height = sensor_obj.film().crop_size()
-        n_light = width * height * self.light_paths
+        n_light = self.wanted_light_paths(width * height)
         technique = BSLCTechnique(scene, self.alpha_max, self.lobe_kind, 1.0, n_light, self.h)
         # Skip what the scene does not need: without an eligible BSDF this is lvc_bpt.
         self.technique = technique if technique.any_eligible else None

@@ -4,8 +4,8 @@
 
 One pass, each stage one vectorized kernel:
 
-1. light pass: ``N = width * height * light_paths`` light subpaths; every vertex whose BSDF is not
-   purely delta goes into the light vertex cache (vertex_cache.py) with its MIS sums (mis.py);
+1. light pass: ``N = round(width * height * light_paths)`` light subpaths; every vertex whose BSDF
+   is not purely delta goes into the light vertex cache (vertex_cache.py) with its MIS sums (mis.py);
 2. light tracing (``t = 1``): every cached vertex is connected to the camera and splatted into a
    separate image block;
 3. eye pass: one eye subpath per pixel; at each non-delta vertex emitter hits (``s = 0``),
@@ -28,6 +28,7 @@ subpaths of different pixels can be connected; different passes draw different w
 from __future__ import annotations
 
 import gc
+import math
 import time as _time
 import weakref
 
@@ -64,6 +65,15 @@ def _read_int(props: mi.Properties, key: str, default: int, lo: int) -> int:
     if value < lo and not (key == "max_depth" and value == -1):
         allowed = ">= 1 or -1 (unlimited)" if key == "max_depth" else f">= {lo}"
         raise ValueError(f"lvc_bpt: parameter '{key}' must be {allowed}, got {value}")
+    return value
+
+
+def _read_positive(props: mi.Properties, key: str, default):
+    """A number > 0 (an integer stays an integer)."""
+    value = props.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0 \
+            or not math.isfinite(value):
+        raise ValueError(f"lvc_bpt: parameter '{key}' must be a number > 0, got {value!r}")
     return value
 
 
@@ -269,8 +279,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
        - Hide directly visible emitters: camera rays pass through them and see what lies
          behind, as in Mitsuba's ``path`` and ``volpath``. (Default: false)
      * - light_paths
-       - |int|
-       - Light subpaths per pixel and pass. (Default: 1)
+       - |float|
+       - Light subpaths per pixel and pass, any number > 0: a pass traces
+         ``round(width * height * light_paths)`` of them (at least one). Fewer than one per
+         pixel makes a pass cheaper (the connections per eye vertex stay ``|C| / N``).
+         (Default: 1)
      * - memory_budget_mb
        - |float|
        - Memory the light vertex cache may take; passes trace fewer light subpaths than
@@ -303,13 +316,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         require_jit_variant()
         self.max_depth = _read_int(props, "max_depth", -1, 1)
         self.rr_depth = _read_int(props, "rr_depth", 5, 1)
-        self.light_paths = _read_int(props, "light_paths", 1, 1)
-        self.memory_budget_mb = props.get("memory_budget_mb", 4096.0)
-        if (isinstance(self.memory_budget_mb, bool) or not isinstance(self.memory_budget_mb, (int, float))
-                or not self.memory_budget_mb > 0):
-            raise ValueError(f"{self.name}: parameter 'memory_budget_mb' must be a number > 0, "
-                             f"got {self.memory_budget_mb!r}")
-        self.memory_budget_mb = float(self.memory_budget_mb)
+        self.light_paths = _read_positive(props, "light_paths", 1)
+        self.memory_budget_mb = float(_read_positive(props, "memory_budget_mb", 4096.0))
         self.hide_emitters = bool(props.get("hide_emitters", False))
         self.mis_kind = str(props.get("mis", "balance"))
         if self.mis_kind not in _mis.HEURISTICS:
@@ -431,7 +439,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         splat_block = film.create_block(normalize=True)
         for b in list(eye_blocks.values()) + [splat_block]:
             b.clear()
-        stats = {"passes": spp, "light_paths_per_pass": n_pixels * self.light_paths,
+        stats = {"passes": spp, "light_paths_per_pass": self.wanted_light_paths(n_pixels),
                  "cache_vertices": 0, "bytes_per_cached_vertex": bytes_per_vertex(self._layout),
                  "nonfinite_samples": 0, "cache_retraces": 0}
         # Non-finite samples discarded, counted on the device (discard_nonfinite).
@@ -526,12 +534,16 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self.trace_eye_paths(scene, sensor, table, cache, size, n_light, pass_seed, wav_sample,
                              time, eye_blocks, stats)
 
+    def wanted_light_paths(self, n_pixels: int) -> int:
+        """``light_paths`` per pixel, rounded to a whole number of at least one."""
+        return max(1, round(n_pixels * self.light_paths))
+
     def light_path_count(self, n_pixels: int) -> int:
         """Light subpaths of a pass: ``light_paths`` per pixel, fewer where the cache they are
         expected to fill (the last pass's vertices per path, with the sort's key and
         temporaries) would exceed ``memory_budget_mb``. Fewer light paths only change the
         techniques' counts, which the MIS weights and the light-tracing scale take into account."""
-        wanted = n_pixels * self.light_paths
+        wanted = self.wanted_light_paths(n_pixels)
         # The cache is allocated 25% above the guess; per slot its record, the order key (also
         # kept sorted) and the order, and the sort's temporaries (about 16 bytes).
         key_bytes = 8 if self._order_key_type(wanted) is mi.UInt64 else 4

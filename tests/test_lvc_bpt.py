@@ -74,6 +74,17 @@ def test_memory_budget_limits_light_paths_and_stays_unbiased():
     compare(scene, "path", "cornell_box_budget", hide_emitters=True, memory_budget_mb=0.05)
 
 
+def test_fewer_light_paths_than_pixels_stay_unbiased():
+    """light_paths below 1 traces round(pixels * light_paths) light subpaths a pass; the image
+    still converges to Mitsuba's path (the counts enter the MIS weights and light tracing)."""
+    scene = example("cornell_box")
+    integ = load_integrator("lvc_bpt", max_depth=DEPTH, light_paths=0.3)
+    mi.render(scene, integrator=integ, spp=1, seed=3)
+    assert integ.last_stats["light_paths_per_pass"] == round(RES * RES * 0.3)
+    assert integ.params()["light_paths"] == 0.3
+    compare(scene, "path", "cornell_box_light_paths_0.3", hide_emitters=True, light_paths=0.3)
+
+
 def test_budget_limited_light_path_count_stays_while_it_fits():
     """The light-path count is a key of the frozen kernels' recordings: where memory_budget_mb
     limits it, a pass keeps the last pass's count while that fits the budget and uses at least
@@ -1012,7 +1023,9 @@ def test_connections_draw_only_vertices_within_the_depth_limit(max_depth):
 
 @pytest.mark.parametrize("key,value", [
     ("max_depth", 0), ("max_depth", -2), ("max_depth", 2.5), ("max_depth", "five"),
-    ("rr_depth", 0), ("light_paths", 0), ("light_paths", -1), ("mis", "maximum"),
+    ("rr_depth", 0), ("light_paths", 0), ("light_paths", -1), ("light_paths", -0.5),
+    ("light_paths", float("nan")), ("light_paths", float("inf")), ("light_paths", "one"),
+    ("memory_budget_mb", 0), ("mis", "maximum"),
     ("debug_technique", "bsdf"),
 ])
 def test_invalid_parameter_names_key(key, value):
