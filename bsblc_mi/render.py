@@ -7,6 +7,7 @@ passes weighted by their sample counts, which is the equal-weight mean when all 
 same count (only a final pass that completes ``spp`` can be smaller). The sum is kept on the host
 in float64 (one device-to-host copy per pass, none inside kernels), so the mean of ``K`` passes is
 the float64 mean of ``K`` separate ``mi.render`` calls with those seeds, rounded once to float32.
+The film's storage is averaged the same way and put back, so the film holds the mean too.
 """
 from __future__ import annotations
 
@@ -194,6 +195,30 @@ def _channel_names(film: mi.Film, n_channels: int) -> List[str]:
     return defaults.get(n_channels, [f"C{i}" for i in range(n_channels)])
 
 
+def _normalized_storage(film: mi.Film) -> Optional[np.ndarray]:
+    """The film's raw storage (``film.develop(raw=True)``: the stored channels, then the weight)
+    with each pixel divided by its weight, in float64, or None for a film without one.
+
+    Why: a film's development is this, converted linearly to its pixel format; the passes' mean
+    of it, stored back with weight 1 (``film_storage.store_raw``), makes the film develop the
+    mean image, so ``film.write()`` after a progressive render writes what it returned."""
+    try:
+        raw = np.asarray(film.develop(raw=True), dtype=np.float64)
+    except Exception:
+        return None
+    weight = raw[..., -1:]
+    # A weight of 0 (no eye sample, e.g. ptracer) develops as 1.
+    return raw[..., :-1] / np.where(weight != 0, weight, 1.0)
+
+
+def _store_mean(film: mi.Film, storage_mean: np.ndarray) -> None:
+    """Leaves ``film`` holding the mean of the passes (``_normalized_storage``)."""
+    from .film_storage import store_raw
+    height, width, channels = storage_mean.shape
+    raw = np.concatenate([storage_mean, np.ones((height, width, 1))], axis=-1)
+    store_raw(film, mi.Float(raw.astype(np.float32).ravel()), channels + 1)
+
+
 def _positive(name: str, value: Optional[Union[int, float]], integral: bool) -> None:
     if value is None:
         return
@@ -234,6 +259,7 @@ def render_progressive(scene: mi.Scene,
     Returns:
         The accumulated :class:`ProgressiveResult`. On ``KeyboardInterrupt`` (Ctrl-C) the passes
         completed so far are returned with ``interrupted=True`` (a zero image if none completed).
+        The sensor's film is left holding the mean image too (``film.develop()``, ``write()``).
 
     Raises:
         ValueError: a non-positive ``spp``, ``time_budget`` or ``spp_per_pass``.
@@ -252,8 +278,10 @@ def render_progressive(scene: mi.Scene,
         spp = scene_spp
     name, params = describe_integrator(integrator)
 
+    film = sensor_obj.film()
     total: Optional[np.ndarray] = None   # float64 sum of spp_i * image_i
     mean: Optional[np.ndarray] = None
+    storage_total: Optional[np.ndarray] = None  # the same sum of the film's storage
     spp_done, seeds, stats = 0, [], {}
     first_pass_s = 0.0
     interrupted = False
@@ -267,9 +295,13 @@ def render_progressive(scene: mi.Scene,
             image = np.asarray(image, dtype=np.float64) * pass_spp
             new_total = image if total is None else total + image
             new_mean = (new_total / (spp_done + pass_spp)).astype(np.float32)
+            storage = _normalized_storage(film)
+            new_storage = (None if storage is None or (seeds and storage_total is None)
+                           else storage * pass_spp + (0.0 if storage_total is None
+                                                      else storage_total))
             # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
-            total, mean, spp_done, seeds = (new_total, new_mean, spp_done + pass_spp,
-                                            seeds + [pass_seed])
+            total, mean, storage_total, spp_done, seeds = (
+                new_total, new_mean, new_storage, spp_done + pass_spp, seeds + [pass_seed])
             elapsed = time.perf_counter() - start
             if len(seeds) == 1:
                 first_pass_s = elapsed
@@ -293,8 +325,9 @@ def render_progressive(scene: mi.Scene,
     finally:
         sampler.set_sample_count(scene_spp)
     elapsed = time.perf_counter() - start
+    if storage_total is not None and len(seeds) > 1:
+        _store_mean(film, storage_total / spp_done)
 
-    film = sensor_obj.film()
     if mean is None:
         size = film.crop_size()
         n_channels = 3

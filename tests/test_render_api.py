@@ -52,6 +52,41 @@ def test_equal_weight_mean_of_passes(scene):
                               np.asarray(mi.render(scene, seed=8, spp=1)))
 
 
+@pytest.mark.parametrize("integrator,film", [
+    ("path", {}), ("lvc_bpt", {}),
+    ("lvc_bpt", {"pixel_format": "rgba", "rfilter": {"type": "gaussian"}}),
+    ("ptracer", {"pixel_format": "luminance"}),
+])
+def test_film_holds_the_mean_of_the_passes(integrator, film, tmp_path):
+    """After a progressive render the film develops (and writes) the returned mean, not the
+    last pass's image, in every pixel format (its storage is averaged, film_storage.py)."""
+    film_dict = {"type": "hdrfilm", "width": 16, "height": 12, "pixel_format": "rgb", **film}
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": integrator, "max_depth": 4},
+        "sensor": {"type": "perspective", "fov": 45, "film": film_dict,
+                   "to_world": mi.ScalarTransform4f().look_at([0, 0, 4], [0, 0, 0], [0, 1, 0])},
+        "light": {"type": "point", "position": [0.5, 1.5, 2.5], "intensity": {"type": "rgb", "value": 8}},
+        "ball": {"type": "sphere", "bsdf": {"type": "diffuse"}},
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                  "to_world": mi.ScalarTransform4f().translate([0, -1, 0]).rotate([1, 0, 0], -90)
+                  .scale(4)},
+    })
+    result = bsblc_mi.render_progressive(scene, spp=3, seed=1)
+    film_obj = scene.sensors()[0].film()
+    last = np.asarray(mi.render(scene, seed=3, spp=1))  # the last pass alone
+    assert not np.allclose(result.image, last.reshape(result.image.shape), rtol=1e-3)
+    mi.render(scene, seed=3, spp=1)  # ... which the film held; render the mean again
+    result = bsblc_mi.render_progressive(scene, spp=3, seed=1)
+    developed = np.asarray(film_obj.develop()).reshape(result.image.shape)
+    # (hdrfilm develops to its component format, float16 by default)
+    np.testing.assert_allclose(developed, result.image, rtol=1e-3, atol=1e-6)
+    film_obj.write(str(tmp_path / "film.exr"))
+    written = np.asarray(mi.Bitmap(str(tmp_path / "film.exr")), dtype=np.float32)
+    np.testing.assert_allclose(written.reshape(result.image.shape), result.image,
+                               rtol=1e-3, atol=1e-6)
+
+
 def test_last_pass_completes_spp(scene):
     result = bsblc_mi.render_progressive(scene, spp=5, spp_per_pass=2, seed=0)
     assert (result.spp, result.passes, result.seeds, result.spp_per_pass) == (5, 3, [0, 1, 2], 2)
