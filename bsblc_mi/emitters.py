@@ -35,6 +35,9 @@ _KIND_OF_CLASS = {
     "DirectionalEmitter": DIRECTIONAL,
     "ConstantBackgroundEmitter": ENVIRONMENT,
     "EnvironmentMapEmitter": ENVIRONMENT,
+    # Sun and sky: an environment whose own sample_ray, pdf_direction and eval agree (tested
+    # against path, light tracing alone as well); Mitsuba 3.9's timed_sunsky fails in its path.
+    "SunskyEmitter": ENVIRONMENT,
 }
 
 
@@ -91,7 +94,7 @@ class EmitterTable:
             if name not in _KIND_OF_CLASS:
                 raise UnsupportedEmitterError(
                     f"emitter type '{name}' is not supported by the bidirectional integrators "
-                    f"(supported: area, point, spot, directional, constant, envmap)")
+                    f"(supported: area, point, spot, directional, constant, envmap, sunsky)")
             kind[i] = _KIND_OF_CLASS[name]
             weight[i] = float(e.sampling_weight()) / total_weight
             if kind[i] == AREA:

@@ -46,10 +46,11 @@ SCENES = {
     "constant": lambda env: open_ground(emitter={
         "type": "constant", "radiance": {"type": "rgb", "value": [0.5, 1, 2]}}),
     "envmap": lambda env: open_ground(emitter={"type": "envmap", "filename": env}),
+    "sunsky": lambda env: open_ground(emitter={"type": "sunsky", "hour": 15.0}),
 }
 
 KINDS = {"area": AREA, "point": POINT, "spot": SPOT, "directional": DIRECTIONAL,
-         "constant": ENVIRONMENT, "envmap": ENVIRONMENT}
+         "constant": ENVIRONMENT, "envmap": ENVIRONMENT, "sunsky": ENVIRONMENT}
 
 
 @pytest.fixture(scope="module", params=list(SCENES))
@@ -79,7 +80,7 @@ def _analytic_emission_pdf(name, scene, ray, it) -> np.ndarray:
         return np.full(N, disk)
     if name == "constant":
         return np.full(N, disk / (4 * math.pi))
-    return None  # envmap: checked through Mitsuba's weights only
+    return None  # envmap, sunsky: checked through Mitsuba's weights only
 
 
 def test_kind_flags(case):
@@ -129,7 +130,7 @@ def test_emission_pdf_matches_analytic_and_sample_ray_weight(case):
         si.p, si.n, si.sh_frame = ray.o, ps.n, mi.Frame3f(ps.n)
         si.wi = si.to_local(ray.d)
         le = emitter.eval(si) * cos_light
-    elif name in ("constant", "envmap"):
+    elif name in ("constant", "envmap", "sunsky"):
         si = dr.zeros(mi.SurfaceInteraction3f, N)
         si.wi = ray.d  # an escaped eye ray's wi: the environment lies along -wi
         le = emitter.eval(si) + mi.Spectrum(dr.zeros(mi.Float, N))
@@ -138,7 +139,7 @@ def test_emission_pdf_matches_analytic_and_sample_ray_weight(case):
     recon = np.asarray(weight * mi.Float(pdf), dtype=np.float64)
     if le is not None:
         le = np.asarray(le, dtype=np.float64)
-        if name == "envmap":
+        if name in ("envmap", "sunsky"):
             # A few samples on texel borders or near the poles differ by a few percent between
             # Mitsuba's warp density and its sample weight (float32); the rest agree tightly.
             close = np.all(np.isclose(recon, le, rtol=5e-3, atol=1e-6), axis=0)
@@ -241,7 +242,7 @@ def test_pick_probability_with_two_emitters():
 
 
 def test_unsupported_emitter_is_rejected():
-    scene = mi.load_dict(open_ground(emitter={"type": "sunsky"}))
+    scene = mi.load_dict(open_ground(emitter={"type": "projector"}))
     with pytest.raises(UnsupportedEmitterError, match="not supported"):
         EmitterTable(scene)
 

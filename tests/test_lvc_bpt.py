@@ -708,16 +708,28 @@ def test_delta_light_matches_ptracer(kind):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["directional", "constant", "envmap"])
+@pytest.mark.parametrize("kind", ["directional", "constant", "envmap", "low sunsky"])
 def test_infinite_light_matches_path(kind, env_file):
     emitter = {
         "directional": {"type": "directional", "direction": [0.3, -1, -0.4],
                         "irradiance": {"type": "rgb", "value": [1.5, 1.5, 1.2]}},
         "constant": {"type": "constant", "radiance": {"type": "rgb", "value": [0.8, 0.9, 1.0]}},
         "envmap": {"type": "envmap", "filename": env_file},
+        "low sunsky": {"type": "sunsky", "hour": 8.5},  # the sun 20 degrees high
     }[kind]
     scene = mi.load_dict(open_ground(res=RES, spp=SPP, emitter=emitter))
-    compare(scene, "path", kind, hide_emitters=True)
+    compare(scene, "path", kind.replace(" ", "_"), hide_emitters=True)
+
+
+@pytest.mark.parametrize("technique", ["", "light_tracing"])
+def test_sunsky_matches_path(technique):
+    """Mitsuba's sun and sky model (sunsky) is an environment light: its light subpaths start
+    from the scene's disk with sunsky's own sample_ray, and light tracing alone (an unbiased
+    technique by itself) agrees with path too."""
+    scene = mi.load_dict(open_ground(res=RES, spp=SPP, emitter={"type": "sunsky", "hour": 15.0}))
+    compare(scene, "path", f"sunsky_{technique or 'all'}", hide_emitters=True,
+            debug_technique=technique, spp=SPP if not technique else 4 * SPP,
+            max_detectable_rel=0.05 if not technique else 0.15)
 
 
 @pytest.mark.parametrize("kind", ["directional", "constant", "rotated envmap"])
