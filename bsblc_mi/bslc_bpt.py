@@ -9,6 +9,7 @@ acceptance ``xi < P`` and the contribution follow in one Dr.Jit kernel, shared b
 """
 from __future__ import annotations
 
+import contextlib
 import time as _time
 
 import drjit as dr
@@ -17,7 +18,8 @@ import mitsuba as mi
 from . import light_bvh as _bvh
 from .bslc import LOBES, BSLCTechnique
 from .lobe import EyeLobe
-from .lvc_bpt import STRATEGIES, LVCBPTIntegrator, sum_per_group
+from .lvc_bpt import (STRATEGIES, LVCBPTIntegrator, filter_overlaps, in_lane_order,
+                      sum_per_group)
 from .rays import scene_bounds
 
 BACKENDS = ("drjit", "native", "auto")
@@ -218,7 +220,10 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         # Candidates are sorted by eye vertex: one fixed-order sum and one add per vertex.
         per_eye, _ = sum_per_group(value, cand.eye, m)
         pixel_pos = dr.gather(mi.Point2f, pos, lanes)
-        block.put(pos=pixel_pos, wavelengths=wavelengths, value=per_eye, weight=0.0, alpha=0.0)
+        with (in_lane_order([block], pixel_pos, per_eye) if filter_overlaps(block)
+              else contextlib.nullcontext()):
+            block.put(pos=pixel_pos, wavelengths=wavelengths, value=per_eye, weight=0.0,
+                      alpha=0.0)
         n_acc = int(accepted[0])
         stats["accepted"] += n_acc
         self.adapt_c(n_acc, m)

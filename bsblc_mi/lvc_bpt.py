@@ -27,6 +27,7 @@ subpaths of different pixels can be connected; different passes draw different w
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import time as _time
@@ -117,6 +118,35 @@ def delta_adjoint_factor(si: mi.SurfaceInteraction3f, bs: mi.BSDFSample3f,
     h = si.wi + bs.eta * bs.wo
     cos_ratio = dr.select(refracted, dr.abs(dr.dot(h, si.wi)) / dr.abs(dr.dot(h, bs.wo)), 1.0)
     return dr.select(dr.isfinite(cos_ratio), cos_ratio, 0.0) * geometric_ratio(si, wo_world)
+
+
+@contextlib.contextmanager
+def in_lane_order(blocks: list, *inputs):
+    """Puts into ``blocks`` inside the ``with`` block run on one thread of Dr.Jit's LLVM pool,
+    so their atomic adds happen in lane order: adds of two threads into one pixel would make
+    the image's last bits depend on thread scheduling (README, "Deterministic"). ``inputs`` are
+    evaluated first, on all threads, the blocks at the end. No-op on the GPU, whose callers sort
+    instead (``splat_in_order``)."""
+    dr.eval(*inputs)
+    if dr.backend_v(inputs[0]) != dr.JitBackend.LLVM:
+        yield
+        return
+    dr.sync_thread()
+    threads = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        yield
+        dr.eval(*[block.tensor() for block in blocks])
+        dr.sync_thread()
+    finally:
+        dr.set_thread_count(threads)
+
+
+def filter_overlaps(block: mi.ImageBlock) -> bool:
+    """Whether ``block``'s filter adds a sample into several pixels (any but a box): then one
+    sample per pixel still makes adds of several samples into one pixel."""
+    rfilter = block.rfilter()  # None: Mitsuba's own short cut for a box
+    return rfilter is not None and rfilter.class_name() != "BoxFilter"
 
 
 @dr.syntax
@@ -790,10 +820,19 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight, float(time),
             self._lp, self._recording_key())
         value = self.discard_nonfinite(value, active)
-        if sensor.film().rfilter().class_name() == "BoxFilter":
-            self.splat_in_order(splat_block, sensor.film(), uv, value, wavelengths, active)
+        film = sensor.film()
+        if dr.backend_v(value) == dr.JitBackend.LLVM:
+            # One thread adds the splats, in cache order, with any filter: 0.2 ms for 48 k
+            # splats at 128x128 (5.8 ms for 765 k at 512x512) against 1.2 (18) ms for the sort
+            # of splat_in_order.
+            pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
+            with in_lane_order([splat_block], pos, value, active):
+                splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
+                                alpha=0.0, active=active)
+        elif film.rfilter().class_name() == "BoxFilter":
+            self.splat_in_order(splat_block, film, uv, value, wavelengths, active)
         else:  # atomic adds: the same image up to the order of float additions
-            pos = uv + mi.Vector2f(sensor.film().crop_offset())  # film coordinates
+            pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
             splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
                             alpha=0.0, active=active)
 
@@ -852,10 +891,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     @staticmethod
     def splat_in_order(block: mi.ImageBlock, film: mi.Film, uv: mi.Point2f, value: mi.Spectrum,
                        wavelengths: mi.Spectrum, active: mi.Bool) -> None:
-        """Light-tracing splats through a box filter, summed per pixel in the order of the cache
-        and added by one lane per pixel: atomic adds of many lanes into one pixel would make the
-        image depend on thread scheduling (a pass's splats share its wavelengths, so their sum
-        converts to colour as they would). ``uv``: positions in the crop window (as a sensor's
+        """Light-tracing splats through a box filter on the GPU, summed per pixel in the order of
+        the cache and added by one lane per pixel: atomic adds of many lanes into one pixel would
+        make the image depend on thread scheduling (a pass's splats share its wavelengths, so
+        their sum converts to colour as they would; the CPU adds them on one thread instead,
+        ``in_lane_order``). ``uv``: positions in the crop window (as a sensor's
         ``sample_direction`` gives them), the block's in the film."""
         width, height = film.crop_size()
         offset = mi.Point2i(film.crop_offset())
@@ -913,10 +953,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if "all" in eye_blocks:
             contributions = {"all": contributions["emitter_hit"] + contributions["nee"]
                              + contributions["connection"]}
-        for i, (key, value) in enumerate(contributions.items()):
-            # Alpha in one block only: the images are added (develop_blocks).
-            eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
-                                alpha=alpha if i == 0 else 0.0)
+        # Each pixel's one sample: wider filters than a box add neighbours into one pixel.
+        blocks = list(eye_blocks.values())
+        with (in_lane_order(blocks, pos, alpha, *contributions.values())
+              if filter_overlaps(blocks[0]) else contextlib.nullcontext()):
+            for i, (key, value) in enumerate(contributions.items()):
+                # Alpha in one block only: the images are added (develop_blocks).
+                eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
+                                    alpha=alpha if i == 0 else 0.0)
         if self.technique is not None:
             self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),

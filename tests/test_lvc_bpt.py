@@ -895,6 +895,41 @@ def test_same_seed_images_are_bit_identical_across_many_renders():
             np.testing.assert_array_equal(image, first[key], err_msg=key)
 
 
+def test_sorted_splats_equal_splats_added_in_lane_order():
+    """The GPU's light-tracing splats (sorted by pixel, summed per pixel, splat_in_order) and
+    the CPU's (added by one thread in lane order, in_lane_order) give the same image; both are
+    the same bits from run to run."""
+    film = mi.load_dict({"type": "hdrfilm", "width": 24, "height": 16, "rfilter": {"type": "box"},
+                         "crop_offset_x": 3, "crop_offset_y": 2, "crop_width": 17,
+                         "crop_height": 11})
+    film.prepare([])
+    n = 5000
+    lane = dr.arange(mi.UInt32, n)
+    uv = mi.Point2f(mi.sample_tea_float32(lane, mi.UInt32(1)),
+                    mi.sample_tea_float32(lane, mi.UInt32(2))) * mi.Point2f(19, 13) - 1
+    value = mi.Spectrum(mi.sample_tea_float32(lane, mi.UInt32(3)))
+    active = mi.sample_tea_float32(lane, mi.UInt32(4)) < 0.8
+    wavelengths = dr.zeros(mi.SurfaceInteraction3f, 1).wavelengths  # (none in RGB)
+    if mi.is_spectral:
+        wavelengths += 550.0
+    images = []
+    for sort in (True, False, True, False):
+        block = film.create_block(normalize=True)
+        block.clear()
+        if sort:
+            LVCBPTIntegrator.splat_in_order(block, film, uv, value, wavelengths, active)
+        else:
+            pos = uv + mi.Vector2f(film.crop_offset())
+            with lvc_bpt_module.in_lane_order([block], pos, value, active):
+                block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0, alpha=0.0,
+                          active=active)
+        images.append(np.asarray(block.tensor()))
+    assert images[0].sum() > 0
+    np.testing.assert_allclose(images[0], images[1], rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(images[0], images[2])
+    np.testing.assert_array_equal(images[1], images[3])
+
+
 def test_same_seed_same_image(box_scene):
     integ = load_integrator("lvc_bpt", max_depth=DEPTH)
     a = np.asarray(mi.render(box_scene, integrator=integ, spp=2, seed=5))

@@ -477,6 +477,25 @@ def test_same_seed_bit_identical_multithreaded(kind):
             assert np.array_equal(value, again[key]), (key, float(np.abs(value - again[key]).max()))
 
 
+@pytest.mark.parametrize("kind", INTEGRATORS)
+def test_same_seed_bit_identical_with_a_gaussian_filter(kind):
+    """Mitsuba's default filter (gaussian) adds each eye sample into several pixels, so adds of
+    two threads meet in a pixel in every pass: those puts run in lane order on one thread
+    (lvc_bpt.in_lane_order), and same-seed images are bit-identical with it too (before the
+    ninth session every strategy image differed from run to run)."""
+    scene_dict = closed_box(res=64)
+    scene_dict["sensor"]["film"]["rfilter"] = {"type": "gaussian"}
+    scene = mi.load_dict(scene_dict)
+    integ = integrator(kind, strategy_images=True)
+    images = []
+    for _ in range(4):
+        render(scene, integ, seed=3, spp=2)
+        images.append({k: np.asarray(v) for k, v in integ.strategy_images.items()})
+    for again in images[1:]:
+        for key, value in images[0].items():
+            assert np.array_equal(value, again[key]), (key, float(np.abs(value - again[key]).max()))
+
+
 def test_backends_bit_identical():
     """Both culling backends accept the same pairs (CULLING_SPEC), so the images agree bit for
     bit."""
