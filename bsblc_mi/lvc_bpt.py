@@ -47,7 +47,7 @@ from .rays import (camera_sees, emission_origin, near_clip_point, offset_floor,
                    past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
 from .search import group_starts
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
-                      vertex_layout)
+                      sampler_warnings, vertex_layout)
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
                            bytes_per_vertex, round_down_coarse, round_up_coarse)
 
@@ -440,7 +440,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 or self._frozen_for[1] is not sensor):
             check_scene(scene, sensor, self.name)  # once per scene and sensor, as the recording
             self._layout = vertex_layout(scene)
-            for message in non_reciprocal_warnings(scene, self.name):
+            for message in (non_reciprocal_warnings(scene, self.name)
+                            + sampler_warnings(sensor, self.name)):
                 mi.Log(mi.LogLevel.Warn, message)
             # Frozen (dr.freeze): later passes replay the kernels' recorded launches instead of
             # tracing them again in Python. One pair of frozen functions per scene and sensor;

@@ -136,6 +136,19 @@ def non_reciprocal_warnings(scene: mi.Scene, name: str) -> list:
             if not is_reciprocal_in_support(bsdf)]
 
 
+def sampler_warnings(sensor: mi.Sensor, name: str) -> list:
+    """A message where the sensor's sampler is not ``independent``: each pass takes one sample
+    per pixel from the integrators' own independent sampler (a stratified sampler stratifies the
+    samples of one render call, not of separate passes), so its type is not used, only its
+    sample count."""
+    kind = sensor.sampler().class_name()
+    if kind == "IndependentSampler":
+        return []
+    return [f"{name}: the sensor's {kind} is used for its sample count only; each pass draws "
+            "its random numbers from an independent sampler (one sample per pixel and pass), so "
+            "there is no stratification over the passes"]
+
+
 def check_sensor(sensor: mi.Sensor, name: str) -> None:
     """Raises ``UnsupportedSensorError`` for a sensor light tracing cannot connect to, or with a
     film other than ``hdrfilm`` (``specfilm``'s image blocks take its own channels)."""

@@ -309,6 +309,18 @@ def test_non_reciprocal_bump_maps_are_found_and_named():
         assert is_reciprocal_in_support(mi.load_dict(plain)), plain
 
 
+@pytest.mark.parametrize("kind", ["independent", "stratified", "multijitter"])
+def test_a_sensor_sampler_other_than_independent_is_named(kind):
+    """Each pass takes one sample per pixel from the integrators' own independent sampler: a
+    stratified sampler's type would be silently ignored, so a warning names it."""
+    from bsblc_mi.support import sampler_warnings
+    scene_dict = diffuse_box(res=8, spp=4)
+    scene_dict["sensor"]["sampler"] = {"type": kind, "sample_count": 4}
+    messages = sampler_warnings(mi.load_dict(scene_dict).sensors()[0], "lvc_bpt")
+    assert bool(messages) == (kind != "independent")
+    assert all("sample count only" in m and "Sampler" in m for m in messages)
+
+
 @pytest.mark.parametrize("bsdf", [
     {"type": "diffuse"}, {"type": "roughdielectric", "alpha": 0.3},
     {"type": "roughplastic", "alpha": 0.2},
