@@ -4,10 +4,11 @@ Why progressive: a time budget ("equal-time comparison") and Ctrl-C both need an
 valid after any whole pass, and error curves need the running image after each pass. Pass ``i``
 renders ``spp_per_pass`` samples per pixel with seed ``seed + i``; the result is the mean of the
 passes weighted by their sample counts, which is the equal-weight mean when all passes have the
-same count (only a final pass that completes ``spp`` can be smaller). The sum is kept on the host
-in float64 (one device-to-host copy per pass, none inside kernels), so the mean of ``K`` passes is
-the float64 mean of ``K`` separate ``mi.render`` calls with those seeds, rounded once to float32.
-The film's storage is averaged the same way and put back, so the film holds the mean too.
+same count (only a final pass that completes ``spp`` can be smaller). The sum is kept on the device
+in float64 (one small kernel per pass; a copy to the host only where a callback wants the running
+image), so the mean of ``K`` passes is the float64 mean of ``K`` separate ``mi.render`` calls with
+those seeds, rounded once to float32. The film's storage is averaged the same way and put back,
+so the film holds the mean too.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
+import drjit as dr
 import numpy as np
 
 import mitsuba as mi
@@ -195,28 +197,44 @@ def _channel_names(film: mi.Film, n_channels: int) -> List[str]:
     return defaults.get(n_channels, [f"C{i}" for i in range(n_channels)])
 
 
-def _normalized_storage(film: mi.Film) -> Optional[np.ndarray]:
+def _normalized_storage(film: mi.Film):
     """The film's raw storage (``film.develop(raw=True)``: the stored channels, then the weight)
-    with each pixel divided by its weight, in float64, or None for a film without one.
+    with each pixel divided by its weight, flat in float64 on the device, and its shape; or
+    ``(None, None)`` for a film without one.
 
     Why: a film's development is this, converted linearly to its pixel format; the passes' mean
     of it, stored back with weight 1 (``film_storage.store_raw``), makes the film develop the
     mean image, so ``film.write()`` after a progressive render writes what it returned."""
     try:
-        raw = np.asarray(film.develop(raw=True), dtype=np.float64)
+        raw = film.develop(raw=True)
     except Exception:
-        return None
-    weight = raw[..., -1:]
+        return None, None
+    height, width, stored = raw.shape
+    channels = stored - 1
+    index = dr.arange(mi.UInt32, height * width * channels)
+    pixel, channel = index // channels, index % channels
+    value = dr.gather(mi.Float, raw.array, pixel * stored + channel)
+    weight = dr.gather(mi.Float, raw.array, pixel * stored + channels)
     # A weight of 0 (no eye sample, e.g. ptracer) develops as 1.
-    return raw[..., :-1] / np.where(weight != 0, weight, 1.0)
+    return mi.Float64(value) / mi.Float64(dr.select(weight != 0, weight, 1.0)), \
+        (height, width, channels)
 
 
-def _store_mean(film: mi.Film, storage_mean: np.ndarray) -> None:
+def _store_mean(film: mi.Film, storage_mean, shape) -> None:
     """Leaves ``film`` holding the mean of the passes (``_normalized_storage``)."""
     from .film_storage import store_raw
-    height, width, channels = storage_mean.shape
-    raw = np.concatenate([storage_mean, np.ones((height, width, 1))], axis=-1)
-    store_raw(film, mi.Float(raw.astype(np.float32).ravel()), channels + 1)
+    height, width, channels = shape
+    index = dr.arange(mi.UInt32, height * width * (channels + 1))
+    pixel, channel = index // (channels + 1), index % (channels + 1)
+    mean = dr.gather(mi.Float, mi.Float(storage_mean), pixel * channels + channel,
+                     channel < channels)
+    store_raw(film, dr.select(channel < channels, mean, 1.0), channels + 1)
+
+
+def _host_mean(total, spp: int, shape: tuple) -> np.ndarray:
+    """The float64 sum ``total`` over ``spp``, rounded once to float32, as an image."""
+    image = np.asarray(mi.Float(total / spp), dtype=np.float32).reshape(shape)
+    return image if len(shape) == 3 else image[:, :, None]
 
 
 def _positive(name: str, value: Optional[Union[int, float]], integral: bool) -> None:
@@ -279,9 +297,10 @@ def render_progressive(scene: mi.Scene,
     name, params = describe_integrator(integrator)
 
     film = sensor_obj.film()
-    total: Optional[np.ndarray] = None   # float64 sum of spp_i * image_i
-    mean: Optional[np.ndarray] = None
-    storage_total: Optional[np.ndarray] = None  # the same sum of the film's storage
+    # On the device, in float64: the sum of spp_i * image_i and the same sum of the film's
+    # storage (one small kernel per pass; copies to the host only for a callback's image).
+    total = storage_total = None
+    shape = storage_shape = None
     spp_done, seeds, stats = 0, [], {}
     first_pass_s = 0.0
     interrupted = False
@@ -292,16 +311,17 @@ def render_progressive(scene: mi.Scene,
             pass_seed = seed + len(seeds)
             image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
                               spp=pass_spp, seed=pass_seed)
-            image = np.asarray(image, dtype=np.float64) * pass_spp
+            shape = tuple(image.shape)
+            image = mi.Float64(image.array) * pass_spp
             new_total = image if total is None else total + image
-            new_mean = (new_total / (spp_done + pass_spp)).astype(np.float32)
-            storage = _normalized_storage(film)
+            storage, storage_shape = _normalized_storage(film)
             new_storage = (None if storage is None or (seeds and storage_total is None)
                            else storage * pass_spp + (0.0 if storage_total is None
                                                       else storage_total))
+            dr.eval(new_total, new_storage)
             # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
-            total, mean, storage_total, spp_done, seeds = (
-                new_total, new_mean, new_storage, spp_done + pass_spp, seeds + [pass_seed])
+            total, storage_total, spp_done, seeds = (new_total, new_storage,
+                                                     spp_done + pass_spp, seeds + [pass_seed])
             elapsed = time.perf_counter() - start
             if len(seeds) == 1:
                 first_pass_s = elapsed
@@ -311,7 +331,7 @@ def render_progressive(scene: mi.Scene,
             if progress is not None:
                 progress(PassInfo(len(seeds) - 1, spp_done, spp, elapsed, time_budget))
             if callback is not None:
-                callback(len(seeds) - 1, mean, elapsed)
+                callback(len(seeds) - 1, _host_mean(total, spp_done, shape), elapsed)
             if spp is not None and spp_done >= spp:
                 break
             if time_budget is not None and elapsed >= time_budget:
@@ -326,8 +346,9 @@ def render_progressive(scene: mi.Scene,
         sampler.set_sample_count(scene_spp)
     elapsed = time.perf_counter() - start
     if storage_total is not None and len(seeds) > 1:
-        _store_mean(film, storage_total / spp_done)
+        _store_mean(film, storage_total / spp_done, storage_shape)
 
+    mean = None if total is None else _host_mean(total, spp_done, shape)
     if mean is None:
         size = film.crop_size()
         n_channels = 3
