@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import math
+import threading
 import time as _time
 import weakref
 
@@ -131,15 +132,21 @@ def in_lane_order(blocks: list, *inputs):
     if dr.backend_v(inputs[0]) != dr.JitBackend.LLVM:
         yield
         return
-    dr.sync_thread()
-    threads = dr.thread_count()
-    dr.set_thread_count(1)
-    try:
-        yield
-        dr.eval(*[block.tensor() for block in blocks])
+    # The thread count is the process's: renders on several Python threads take turns here,
+    # or one could save another's count of 1 and restore it.
+    with _ONE_THREAD:
         dr.sync_thread()
-    finally:
-        dr.set_thread_count(threads)
+        threads = dr.thread_count()
+        dr.set_thread_count(1)
+        try:
+            yield
+            dr.eval(*[block.tensor() for block in blocks])
+            dr.sync_thread()
+        finally:
+            dr.set_thread_count(threads)
+
+
+_ONE_THREAD = threading.RLock()  # (re-entrant: in_lane_order may nest)
 
 
 def filter_overlaps(block: mi.ImageBlock) -> bool:

@@ -221,14 +221,20 @@ def _normalized_storage(film: mi.Film):
 
 
 def _store_mean(film: mi.Film, storage_mean, shape) -> None:
-    """Leaves ``film`` holding the mean of the passes (``_normalized_storage``)."""
+    """Leaves ``film`` holding the mean of the passes (``_normalized_storage``); a film it
+    cannot be put back into is left as it is, with a warning (the returned image is the mean
+    either way)."""
     from .film_storage import store_raw
     height, width, channels = shape
     index = dr.arange(mi.UInt32, height * width * (channels + 1))
     pixel, channel = index // (channels + 1), index % (channels + 1)
     mean = dr.gather(mi.Float, mi.Float(storage_mean), pixel * channels + channel,
                      channel < channels)
-    store_raw(film, dr.select(channel < channels, mean, 1.0), channels + 1)
+    try:
+        store_raw(film, dr.select(channel < channels, mean, 1.0), channels + 1)
+    except Exception as error:
+        mi.Log(mi.LogLevel.Warn, "render_progressive: the film keeps the last pass's image, "
+               f"not the mean of the passes ({error})")
 
 
 def _host_mean(total, spp: int, shape: tuple) -> np.ndarray:
@@ -277,7 +283,8 @@ def render_progressive(scene: mi.Scene,
     Returns:
         The accumulated :class:`ProgressiveResult`. On ``KeyboardInterrupt`` (Ctrl-C) the passes
         completed so far are returned with ``interrupted=True`` (a zero image if none completed).
-        The sensor's film is left holding the mean image too (``film.develop()``, ``write()``).
+        The sensor's film is left holding the mean image too (``film.develop()``, ``write()``),
+        except for integrators with AOVs (``aov``, ``moment``), whose film holds the last pass.
 
     Raises:
         ValueError: a non-positive ``spp``, ``time_budget`` or ``spp_per_pass``.
@@ -297,6 +304,12 @@ def render_progressive(scene: mi.Scene,
     name, params = describe_integrator(integrator)
 
     film = sensor_obj.film()
+    # An integrator with AOVs (aov, moment) stores them after the weight channel: its film
+    # keeps the last pass's image (the mean is returned all the same).
+    try:
+        film_mean = not integrator.aov_names()
+    except Exception:
+        film_mean = False
     # On the device, in float64: the sum of spp_i * image_i and the same sum of the film's
     # storage (one small kernel per pass; copies to the host only for a callback's image).
     total = storage_total = None
@@ -314,7 +327,8 @@ def render_progressive(scene: mi.Scene,
             shape = tuple(image.shape)
             image = mi.Float64(image.array) * pass_spp
             new_total = image if total is None else total + image
-            storage, storage_shape = _normalized_storage(film)
+            storage, storage_shape = (_normalized_storage(film) if film_mean
+                                      else (None, None))
             new_storage = (None if storage is None or (seeds and storage_total is None)
                            else storage * pass_spp + (0.0 if storage_total is None
                                                       else storage_total))
@@ -345,7 +359,8 @@ def render_progressive(scene: mi.Scene,
     finally:
         sampler.set_sample_count(scene_spp)
     elapsed = time.perf_counter() - start
-    if storage_total is not None and len(seeds) > 1:
+    # (An interrupted pass has cleared the film: then one completed pass is put back too.)
+    if storage_total is not None and (len(seeds) > 1 or interrupted):
         _store_mean(film, storage_total / spp_done, storage_shape)
 
     mean = None if total is None else _host_mean(total, spp_done, shape)

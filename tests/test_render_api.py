@@ -87,6 +87,38 @@ def test_film_holds_the_mean_of_the_passes(integrator, film, tmp_path):
                                rtol=1e-3, atol=1e-6)
 
 
+@pytest.mark.parametrize("interrupted_pass", [2, 3])
+def test_film_holds_the_mean_after_an_interrupt(interrupted_pass):
+    """Ctrl-C during a pass (after the film was prepared for it) leaves the film holding the
+    mean of the completed passes, also of a single one."""
+    scene = mi.load_file(CORNELL, res=16, max_depth=4)
+    integ = mi.load_dict({"type": "lvc_bpt", "max_depth": 4})
+    calls = [0]
+    trace = integ.trace_eye_paths
+
+    def interrupted(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == interrupted_pass:
+            raise KeyboardInterrupt
+        return trace(*args, **kwargs)
+    integ.trace_eye_paths = interrupted
+    result = bsblc_mi.render_progressive(scene, integrator=integ, spp=5, seed=1)
+    assert result.interrupted and result.passes == interrupted_pass - 1
+    developed = np.asarray(scene.sensors()[0].film().develop()).reshape(result.image.shape)
+    assert result.image.sum() > 0
+    np.testing.assert_allclose(developed, result.image, rtol=1e-3, atol=1e-6)
+
+
+def test_integrator_with_aovs_renders_progressively():
+    """aov and moment store their channels after the film's weight: their film keeps the last
+    pass (putting the mean back raised 'mismatched channel counts' after the last pass)."""
+    scene = mi.load_file(CORNELL, res=16, max_depth=4)
+    for integ in ({"type": "aov", "aovs": "dd.y:depth", "img": {"type": "path"}},
+                  {"type": "moment", "img": {"type": "path"}}):
+        result = bsblc_mi.render_progressive(scene, integrator=mi.load_dict(integ), spp=3)
+        assert result.passes == 3 and np.all(np.isfinite(result.image)) and result.image.any()
+
+
 def test_last_pass_completes_spp(scene):
     result = bsblc_mi.render_progressive(scene, spp=5, spp_per_pass=2, seed=0)
     assert (result.spp, result.passes, result.seeds, result.spp_per_pass) == (5, 3, [0, 1, 2], 2)
