@@ -55,6 +55,25 @@ from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCa
 # Strategies with their own debug image (``strategy_images = true``), pbrt-style.
 STRATEGIES = ("emitter_hit", "nee", "connection", "light_tracing")
 
+# Longest max_depth of st_images (their pairs: max_depth (max_depth + 3) / 2 - 1 images).
+_MAX_ST_DEPTH = 12
+
+
+def st_pairs(max_depth: int) -> list:
+    """The ``(s, t)`` pairs of light and eye subpath vertices that paths of 1 to
+    ``max_depth`` segments (``s + t - 1``) have: ``t = 1`` light tracing (``s >= 2``, the cache
+    holds no vertex on a light), ``t >= 2`` eye strategies."""
+    return [(s, k + 1 - s) for k in range(1, max_depth + 1) for s in range(0, k + 1)
+            if not (k + 1 - s == 1 and s < 2)]
+
+
+def eye_st_slot(s, t):
+    """Slot of an eye strategy ``(s, t)`` (``t >= 2``) in the eye kernel's per-pair sums:
+    ``k (k - 1) / 2 + s`` for its path of ``k = s + t - 1`` segments."""
+    k = s + t - 1
+    return k * (k - 1) // 2 + s
+
+
 # A light subpath stores at most this many vertices per path before the cache grows (the cache is
 # re-traced with the measured size on overflow, so this only sets the first guess).
 _CACHE_GUESS_PER_PATH = 4
@@ -334,6 +353,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
          ``light_tracing``) of the last render in ``integrator.strategy_images``; they add up to
          the returned image. (Default: false)
 
+     * - st_images
+       - |bool|
+       - Keep one image per pair ``(s, t)`` of light and eye subpath vertices (pbrt's strategy
+         images: ``s = 0`` emitter hits, ``s = 1`` NEE, ``t = 1`` light tracing, the rest
+         cache connections) of the last render in ``integrator.st_images``, keyed
+         ``"s{s}_t{t}"``; they add up to the returned image. Needs ``max_depth`` from 1 to 12
+         (an image per pair: ``max_depth (max_depth + 3) / 2 - 1`` of them). (Default: false)
      * - debug_technique
        - |string|
        - Validation aid: render with this one strategy alone, unweighted (MIS off). Each of
@@ -362,6 +388,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                              f"got {self.mis_kind!r}")
         self.keep_strategy_images = bool(props.get("strategy_images", False))
         self.strategy_images = {}
+        self.keep_st_images = bool(props.get("st_images", False))
+        if self.keep_st_images and not 1 <= self.max_depth <= _MAX_ST_DEPTH:
+            raise ValueError(f"{self.name}: parameter 'st_images' needs a max_depth from 1 to "
+                             f"{_MAX_ST_DEPTH} (one image per (s, t) pair), got {self.max_depth}")
+        self.st_images = {}
         self.debug_technique = str(props.get("debug_technique", ""))
         if self.debug_technique not in ("",) + self.strategies():
             raise ValueError(f"{self.name}: parameter 'debug_technique' must be empty or one of "
@@ -373,6 +404,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         self._ray_floor = 1.0  # ray offsets as Mitsuba's until a render sees its scene (rays.py)
         self._frozen = {}  # kernel name -> its dr.freeze form (render) ...
         self._frozen_for = None  # ... for this (scene id, sensor, emitter table)
+        self._st_blocks = {}  # st_images: (s, t) -> its image block (render)
         self._layout = LightVertices  # the cache's record type for the scene (vertex_layout)
 
     # --- description -------------------------------------------------------------------------
@@ -475,7 +507,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         eye_blocks = {k: film.create_block() for k in
                       (eye_strategies if self.keep_strategy_images else ("all",))}
         splat_block = film.create_block(normalize=True)
-        for b in list(eye_blocks.values()) + [splat_block]:
+        # st_images: light tracing's (s, 1) blocks are splat blocks, the others eye blocks.
+        self._st_blocks = {pair: film.create_block(normalize=pair[1] == 1)
+                           for pair in (st_pairs(self.max_depth) if self.keep_st_images else ())}
+        for b in list(eye_blocks.values()) + [splat_block] + list(self._st_blocks.values()):
             b.clear()
         stats = {"passes": spp, "light_paths_per_pass": self.wanted_light_paths(n_pixels),
                  "cache_vertices": 0, "bytes_per_cached_vertex": bytes_per_vertex(self._layout),
@@ -516,24 +551,32 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         if coverage is not None:  # edge pixels of a wide filter (film_edges.py)
             splat_scale = splat_scale / mi.Float(coverage.ravel())
         if self.keep_strategy_images:
-            self.strategy_images = self.developed_strategies(film, eye_blocks, splat_block,
-                                                             passes, coverage)
+            self.strategy_images = self.developed_strategies(
+                film, eye_blocks, {"light_tracing": splat_block}, passes, coverage)
+        if self.keep_st_images:
+            images = self.developed_strategies(
+                film, {p: b for p, b in self._st_blocks.items() if p[1] >= 2},
+                {p: b for p, b in self._st_blocks.items() if p[1] == 1}, passes, coverage)
+            self.st_images = {f"s{s}_t{t}": image for (s, t), image in sorted(
+                images.items(), key=lambda item: (item[0][0] + item[0][1], item[0][0]))}
         store_raw(film, combined_raw(eye_raws, splat_raw, splat_scale), eye_raws[0].shape[2])
         return film.develop()
 
     @staticmethod
-    def developed_strategies(film: mi.Film, eye_blocks: dict, splat_block: mi.ImageBlock,
+    def developed_strategies(film: mi.Film, eye_blocks: dict, splat_blocks: dict,
                              passes: int, coverage) -> dict:
-        """Each strategy's image (``strategy_images``), developed by the film on its own."""
+        """Each block's image (``strategy_images``, ``st_images``), developed by the film on
+        its own; light tracing's (``splat_blocks``) over the passes and the edge coverage."""
         images = {}
-        for key, block in list(eye_blocks.items()) + [("light_tracing", splat_block)]:
+        for key, block in list(eye_blocks.items()) + list(splat_blocks.items()):
             film.prepare([])
             film.put_block(block)
             images[key] = film.develop()
-        images["light_tracing"] /= passes
-        if coverage is not None:
-            channels = images["light_tracing"].shape[2]
-            images["light_tracing"] /= mi.TensorXf(np.repeat(coverage, channels, axis=2))
+        for key in splat_blocks:
+            images[key] /= passes
+            if coverage is not None:
+                channels = images[key].shape[2]
+                images[key] /= mi.TensorXf(np.repeat(coverage, channels, axis=2))
         return images
 
     def render_pass(self, scene, sensor, table, pass_seed, wav_sample, eye_blocks, splat_block,
@@ -624,7 +667,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         tech = self.technique
         return (self._ray_floor, self._layout.__name__, self.max_depth, self.rr_depth,
                 self.hide_emitters,
-                self.mis_kind, self.debug_technique,
+                self.mis_kind, self.debug_technique, self.keep_st_images,
                 tech and (tech.lobe_kind, tech.alpha_max))
 
     def _kernel_state(self, *args, **kwargs) -> tuple:
@@ -829,6 +872,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             self._lp, self._recording_key())
         value = self.discard_nonfinite(value, active)
         film = sensor.film()
+        if self.keep_st_images:  # (s, 1): s - 1 segments from the light to the vertex
+            s = cache.vertices.gather(lanes, lanes < size).path_length + 1
+            pos = uv + mi.Vector2f(film.crop_offset())
+            blocks = {pair: block for pair, block in self._st_blocks.items() if pair[1] == 1}
+            with in_lane_order(list(blocks.values()), pos, value, active, s):
+                for (s_pair, _), block in blocks.items():
+                    block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
+                              alpha=0.0, active=active & (s == s_pair))
         if dr.backend_v(value) == dr.JitBackend.LLVM:
             # One thread adds the splats, in cache order, with any filter: 0.2 ms for 48 k
             # splats at 128x128 (5.8 ms for 765 k at 512x512) against 1.2 (18) ms for the sort
@@ -948,10 +999,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             light_per_eye=self._lp)
         view = (*map(int, eye_sample_region(film)), int(width), int(height),
                 *map(int, film.crop_offset()))
-        pos, wavelengths, alpha, L_hit, L_nee, L_conn, records = self._kernel("eye_subpaths",
-                                                                               table)(
-            scene, sensor, table, cache.vertices, inputs, view, float(time),
-            self._recording_key())
+        pos, wavelengths, alpha, L_hit, L_nee, L_conn, records, st_sums = self._kernel(
+            "eye_subpaths", table)(scene, sensor, table, cache.vertices, inputs, view,
+                                   float(time), self._recording_key())
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
         for key, value in contributions.items():
             contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
@@ -969,10 +1019,37 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 # Alpha in one block only: the images are added (develop_blocks).
                 eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
                                     alpha=alpha if i == 0 else 0.0)
+        if self.keep_st_images:
+            self.put_eye_st_images(st_sums, pos, wavelengths)
         if self.technique is not None:
             self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),
                                       stats)
+
+    def put_eye_st_images(self, st_sums: mi.Float, pos: mi.Point2f, wavelengths) -> None:
+        """Puts the eye kernel's per-pair sums into the blocks of ``st_images``."""
+        channels, n = dr.size_v(mi.Spectrum), dr.width(pos)
+        lane = dr.arange(mi.UInt32, n)
+        st_sums = dr.select(dr.isfinite(st_sums), st_sums, 0.0)  # as discard_nonfinite
+        blocks = [(pair, block) for pair, block in self._st_blocks.items() if pair[1] >= 2]
+        with (in_lane_order([b for _, b in blocks], pos, st_sums)
+              if filter_overlaps(blocks[0][1]) else contextlib.nullcontext()):
+            for (s, t), block in blocks:
+                base = (eye_st_slot(s, t) * n + lane) * channels
+                value = mi.Spectrum(*[dr.gather(mi.Float, st_sums, base + c)
+                                      for c in range(channels)])
+                block.put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0, alpha=0.0)
+
+    def put_st_connections(self, value: mi.Spectrum, s: mi.UInt32, t: mi.UInt32,
+                           pos: mi.Point2f, wavelengths) -> None:
+        """Puts connections made outside the eye kernel (the BSLC roulette's, ``s``, ``t`` per
+        lane) into the blocks of ``st_images``: weight 0, as into the main eye block."""
+        blocks = {pair: block for pair, block in self._st_blocks.items()
+                  if pair[0] >= 2 and pair[1] >= 2}
+        with in_lane_order(list(blocks.values()), value, s, t, pos):
+            for (s_pair, t_pair), block in blocks.items():
+                block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0, alpha=0.0,
+                          active=(s == s_pair) & (t == t_pair))
 
     def connectable_counts(self, cache: VertexCache, n_light: int) -> mi.UInt32:
         """``counts[i]``: the cached vertices whose light subpath has at most ``i + 1`` segments
@@ -999,7 +1076,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             (pixel positions, wavelengths, alpha (1 where the camera ray meets a surface or a
             visible environment, as in Mitsuba's path), emitter-hit, NEE and connection
             contributions, and the BSLC eye records (eye_records, eye_alpha, eye_ok) or
-            ``()``)."""
+            ``()``), and the per-pair sums of ``st_images`` or ``()``)."""
         width, height, first_x, first_y, crop_w, crop_h, offset_x, offset_y = view
         n = width * height
         sampler = mi.load_dict({"type": "independent"})
@@ -1030,6 +1107,14 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         L_hit = mi.Spectrum(0.0)                 # s = 0 contributions
         L_nee = mi.Spectrum(0.0)                 # s = 1 contributions
         L_conn = mi.Spectrum(0.0)                # s >= 2 cache connections
+        # Per (s, t) pair (st_images, eye_st_slot): the connections' in a buffer of their own,
+        # which their loop's side effects need (a buffer the outer loop has written before the
+        # nested loop starts "remains dirty" for Dr.Jit).
+        st_sums = st_conn = ()
+        if dr.hint(self.keep_st_images, mode="scalar"):
+            size = eye_st_slot(0, self._depth_limit + 2) * n * dr.size_v(mi.Spectrum)
+            st_sums, st_conn = dr.zeros(mi.Float, size), dr.zeros(mi.Float, size)
+            dr.make_opaque(st_sums, st_conn)
         dVCM = mi.Float(0.0)                     # MIS sums (mis.py), set at the first hit
         dVC = mi.Float(0.0)
         depth = mi.UInt32(0)                     # segments traced so far
@@ -1084,6 +1169,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             w_hit = dr.select(depth == 1, w_direct,
                               self.weight("emitter_hit", 0.0, w_camera))
             L_hit[hit_emitter] += beta * Le * w_hit
+            self.add_st(st_sums, beta * Le * w_hit, 0, depth + 1, idx, n, hit_emitter)
             if dr.hint(use_bslc, mode="scalar"):
                 # Patch 1 [ALGORITHM.md 6]: the split (z, this vertex) is also sampled by the
                 # roulette (after the emitter-hit weight, whose dVCM term stands for NEE).
@@ -1136,7 +1222,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                                      ds.pdf * dr.square(ds.dist), ds.pdf)
             w_camera = (self.h(emission_pdf_w * cos_to_light / (direct_pdf_w * cos_at_light))
                         * (dVCM + dVC * self.h(pdf_rev)))
-            L_nee[nee] += beta * f * em_weight * self.weight("nee", w_light, w_camera)
+            nee_value = beta * f * em_weight * self.weight("nee", w_light, w_camera)
+            L_nee[nee] += nee_value
+            self.add_st(st_sums, nee_value, 1, depth + 1, idx, n, nee)
 
             # --- s >= 2: connections to n_c uniformly drawn cache vertices [ALGORITHM.md 1],
             # among those whose path fits the depth limit (module note, connectable_counts)
@@ -1152,8 +1240,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             while dr.hint(k < n_c, label="lvc_bpt cache connections"):
                 conn = k < n_c
                 y = vertices.gather(self.cache_pick(pick_seed, idx, depth, k, n_fit), conn)
-                L_conn[conn] += self.connect(scene, si, bsdf, beta, dVCM, dVC, depth, y,
-                                             wavelengths, ctx, ctx_light, conn, lobe_here, at_z)
+                conn_value = self.connect(scene, si, bsdf, beta, dVCM, dVC, depth, y,
+                                          wavelengths, ctx, ctx_light, conn, lobe_here, at_z)
+                L_conn[conn] += conn_value
+                self.add_st(st_conn, conn_value, y.path_length + 1, depth + 1, idx, n, conn)
                 k += 1
 
             # --- continue: sample the BSDF
@@ -1168,7 +1258,20 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             ray = spawn_ray(si, wo_world, self._ray_floor)
 
         records = (eye_records, eye_alpha, eye_ok) if use_bslc else ()
-        return pos, wavelengths, film_alpha, L_hit, L_nee, L_conn, records
+        if dr.hint(self.keep_st_images, mode="scalar"):
+            st_sums = st_sums + st_conn
+        return pos, wavelengths, film_alpha, L_hit, L_nee, L_conn, records, st_sums
+
+    def add_st(self, st_sums, value: mi.Spectrum, s, t, lane: mi.UInt32, n: int,
+               active: mi.Bool) -> None:
+        """Adds an eye strategy's ``value`` to its ``(s, t)`` pair's sums (``st_images``;
+        a lane's own pixel only, so the adds need no order)."""
+        if not self.keep_st_images:
+            return
+        channels = dr.size_v(mi.Spectrum)
+        base = (eye_st_slot(s, t) * n + lane) * channels
+        for c in range(channels):
+            dr.scatter_reduce(dr.ReduceOp.Add, st_sums, value[c], base + c, active)
 
     @staticmethod
     def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,

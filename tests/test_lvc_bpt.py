@@ -907,6 +907,53 @@ def test_same_seed_images_are_bit_identical_across_many_renders():
             np.testing.assert_array_equal(image, first[key], err_msg=key)
 
 
+@pytest.mark.parametrize("kind", ["lvc_bpt", "bslc_bpt"])
+def test_st_images_add_up_to_the_image(kind):
+    """st_images keeps one image per (s, t) pair of light and eye subpath vertices (pbrt's
+    strategy images): all pairs of paths up to max_depth, adding up to the returned image, and
+    grouped by s and t to the per-strategy images (emitter hits s = 0, NEE s = 1, light tracing
+    t = 1, connections and the BSLC roulette's the rest)."""
+    depth = 5
+    scene = mi.load_file(os.path.join(SCENES, "glossy_caustic.xml"), res=16, max_depth=depth)
+    integ = load_integrator(kind, max_depth=depth, st_images=True, strategy_images=True)
+    image = np.asarray(mi.render(scene, integrator=integ, spp=2, seed=1))
+    pairs = lvc_bpt_module.st_pairs(depth)
+    assert len(pairs) == depth * (depth + 3) // 2 - 1
+    assert set(integ.st_images) == {f"s{s}_t{t}" for s, t in pairs}
+    st = {pair: np.asarray(integ.st_images[f"s{pair[0]}_t{pair[1]}"]) for pair in pairs}
+    tol = 1e-6 * np.abs(image).max()
+    np.testing.assert_allclose(sum(st.values()), image, atol=tol)
+    tech = {k: np.asarray(v) for k, v in integ.strategy_images.items()}
+    groups = {"emitter_hit": lambda s, t: s == 0, "nee": lambda s, t: s == 1 and t >= 2,
+              "light_tracing": lambda s, t: t == 1,
+              "connection": lambda s, t: s >= 2 and t >= 2}
+    for name, member in groups.items():
+        group = sum(v for (s, t), v in st.items() if member(s, t))
+        expected = tech[name] + (tech["bslc"] if name == "connection" and "bslc" in tech else 0)
+        if name != "emitter_hit":  # (the camera sees no emitter in this scene)
+            assert group.max() > 0, name
+        np.testing.assert_allclose(group, expected, atol=tol, err_msg=name)
+    if kind == "bslc_bpt":
+        assert integ.last_stats["accepted"] > 0 and tech["bslc"].max() > 0
+
+
+@pytest.mark.parametrize("length", [2, 3])
+def test_st_images_of_a_path_length_match_path(length):
+    """The st_images of paths of ``length`` segments (s + t - 1) add up to what Mitsuba's path
+    renders with max_depth = length and not with length - 1 (an independent reference)."""
+    scene = example("cornell_box")
+    integ = load_integrator("lvc_bpt", max_depth=DEPTH, st_images=True, hide_emitters=True)
+    test = []
+    for k in range(REPLICAS):
+        mi.render(scene, integrator=integ, spp=SPP, seed=k)
+        test.append(sum(np.asarray(v, dtype=np.float64) for key, v in integ.st_images.items()
+                        if sum(int(x[1:]) for x in key.split("_")) - 1 == length))
+    refs = [render_replicas(scene, load_integrator("path", max_depth=d, hide_emitters=True),
+                            REPLICAS, REF_SPP, seed=10_000 + 100 * d) for d in (length, length - 1)]
+    assert_regions_agree(np.stack(test), refs[0] - refs[1], f"st_images_length_{length}",
+                         max_detectable_rel=0.08)
+
+
 def test_sorted_splats_equal_splats_added_in_lane_order():
     """The GPU's light-tracing splats (sorted by pixel, summed per pixel, splat_in_order) and
     the CPU's (added by one thread in lane order, in_lane_order) give the same image; both are
@@ -1085,7 +1132,7 @@ def test_connections_draw_only_vertices_within_the_depth_limit(max_depth):
     ("max_depth", 0), ("max_depth", -2), ("max_depth", 2.5), ("max_depth", "five"),
     ("rr_depth", 0), ("light_paths", 0), ("light_paths", -1), ("light_paths", -0.5),
     ("light_paths", float("nan")), ("light_paths", float("inf")), ("light_paths", "one"),
-    ("memory_budget_mb", 0), ("mis", "maximum"),
+    ("memory_budget_mb", 0), ("st_images", True), ("mis", "maximum"),
     ("debug_technique", "bsdf"),
 ])
 def test_invalid_parameter_names_key(key, value):
