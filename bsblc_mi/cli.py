@@ -305,6 +305,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise CliError(f"cannot write '{args.output}': {clean_error_message(e)}",
                        EXIT_FAILURE) from e
 
+    written = write_strategy_images(output, result, metadata)
     summary = (f"{result.spp} spp in {result.passes} passes, {result.time_s:.2f} s "
                f"(first pass {result.first_pass_s:.2f} s), integrator {name}")
     if result.interrupted:
@@ -312,6 +313,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
               file=sys.stderr)
     else:
         print(f"bsblc: wrote {args.output}: {summary}")
+    if written:
+        print(f"bsblc: wrote {len(written)} strategy images as {strategy_image_path(output, '*')}")
     if result.stats:
         print(f"bsblc: stats: {format_stats(result.stats)}")
         nonfinite = result.stats.get("nonfinite_samples", 0)
@@ -319,6 +322,28 @@ def _cmd_render(args: argparse.Namespace) -> int:
             print(f"bsblc: warning: {nonfinite} non-finite samples were discarded",
                   file=sys.stderr)
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def strategy_image_path(output: str, name: str) -> str:
+    """``OUT.exr`` -> ``OUT.<name>.exr``: where a strategy image of ``OUT.exr`` is written."""
+    stem, ext = os.path.splitext(output)
+    return f"{stem}.{name}{ext or '.exr'}"
+
+
+def write_strategy_images(output: str, result, metadata: dict) -> list:
+    """Writes the render's per-strategy images (lvc_bpt / bslc_bpt with ``strategy_images`` or
+    ``st_images`` on) next to ``output``, each with the render's metadata and its name."""
+    written = []
+    for name, image in result.strategy_images.items():
+        path = strategy_image_path(output, name)
+        channels = result.channels if len(result.channels) == image.shape[2] else None
+        try:
+            write_exr(path, image, {**metadata, "strategy": name}, channels)
+        except (OSError, ValueError) as e:
+            raise CliError(f"cannot write '{path}': {clean_error_message(e)}",
+                           EXIT_FAILURE) from e
+        written.append(path)
+    return written
 
 
 def _cmd_info(args: argparse.Namespace) -> int:

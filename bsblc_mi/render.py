@@ -59,6 +59,9 @@ class ProgressiveResult:
     channels: List[str]        #: channel names of ``image`` (``R, G, B`` for an RGB film)
     stats: Dict[str, Any] = field(default_factory=dict)  #: merged ``integrator.last_stats``
     interrupted: bool = False  #: True when Ctrl-C stopped the rendering early
+    #: Means of the integrator's per-strategy images (``strategy_images``, ``st_images`` of
+    #: lvc_bpt / bslc_bpt where they are switched on), by name; they add up to ``image``.
+    strategy_images: Dict[str, np.ndarray] = field(default_factory=dict)
 
     def metadata(self, **extra: Any) -> Dict[str, str]:
         """EXR header metadata describing this result (see :func:`write_exr`).
@@ -237,6 +240,17 @@ def _store_mean(film: mi.Film, storage_mean, shape) -> None:
                f"not the mean of the passes ({error})")
 
 
+def _strategy_images(integrator: mi.Integrator) -> Dict[str, Any]:
+    """The last render's per-strategy images of lvc_bpt / bslc_bpt (``strategy_images``,
+    ``st_images``; empty for other integrators or where they are off)."""
+    images: Dict[str, Any] = {}
+    for attribute in ("strategy_images", "st_images"):
+        value = getattr(integrator, attribute, None)
+        if isinstance(value, Mapping):
+            images.update(value)
+    return images
+
+
 def _host_mean(total, spp: int, shape: tuple) -> np.ndarray:
     """The float64 sum ``total`` over ``spp``, rounded once to float32, as an image."""
     image = np.asarray(mi.Float(total / spp), dtype=np.float32).reshape(shape)
@@ -314,6 +328,7 @@ def render_progressive(scene: mi.Scene,
     # storage (one small kernel per pass; copies to the host only for a callback's image).
     total = storage_total = None
     shape = storage_shape = None
+    strategy_totals: Dict[str, Any] = {}  # the same sums of each strategy image
     spp_done, seeds, stats = 0, [], {}
     first_pass_s = 0.0
     interrupted = False
@@ -332,10 +347,14 @@ def render_progressive(scene: mi.Scene,
             new_storage = (None if storage is None or (seeds and storage_total is None)
                            else storage * pass_spp + (0.0 if storage_total is None
                                                       else storage_total))
-            dr.eval(new_total, new_storage)
+            new_strategies = {
+                key: mi.Float64(value.array) * pass_spp + strategy_totals.get(key, 0.0)
+                for key, value in _strategy_images(integrator).items()}
+            dr.eval(new_total, new_storage, new_strategies)
             # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
-            total, storage_total, spp_done, seeds = (new_total, new_storage,
-                                                     spp_done + pass_spp, seeds + [pass_seed])
+            total, storage_total, strategy_totals, spp_done, seeds = (
+                new_total, new_storage, new_strategies, spp_done + pass_spp,
+                seeds + [pass_seed])
             elapsed = time.perf_counter() - start
             if len(seeds) == 1:
                 first_pass_s = elapsed
@@ -371,7 +390,9 @@ def render_progressive(scene: mi.Scene,
     return ProgressiveResult(
         image=mean, spp=spp_done, passes=len(seeds), spp_per_pass=spp_per_pass, time_s=elapsed,
         first_pass_s=first_pass_s, seeds=seeds, integrator=name, integrator_params=params,
-        channels=_channel_names(film, mean.shape[2]), stats=stats, interrupted=interrupted)
+        channels=_channel_names(film, mean.shape[2]), stats=stats, interrupted=interrupted,
+        strategy_images={key: _host_mean(value, spp_done, shape)
+                         for key, value in strategy_totals.items()})
 
 
 def write_exr(path: Union[str, os.PathLike], image: np.ndarray,

@@ -53,6 +53,27 @@ def test_render_path_to_exr_matches_api(tmp_path):
     np.testing.assert_allclose(image, expected.image, rtol=1e-6, atol=1e-7)
 
 
+def test_render_writes_strategy_images(tmp_path):
+    """With strategy_images / st_images on, the render writes each strategy's mean image next
+    to the output (OUT.<name>.exr, with the render's metadata); each set adds up to it."""
+    out = tmp_path / "cb.exr"
+    proc = bsblc("render", CORNELL, "-o", str(out), *SMALL, "--integrator", "lvc_bpt",
+                 "--param", "max_depth=3", "--param", "strategy_images=true",
+                 "--param", "st_images=true", "--spp", "3", "--variant", mi.variant())
+    assert proc.returncode == 0, proc.stderr
+    image = bsblc_mi.read_exr(out)[0]
+    strategies = ("emitter_hit", "nee", "connection", "light_tracing")
+    pairs = [f"s{s}_t{t}" for s, t in bsblc_mi.lvc_bpt.st_pairs(3)]
+    assert f"wrote {len(strategies) + len(pairs)} strategy images" in proc.stdout
+    for names in (strategies, pairs):
+        total = 0
+        for name in names:
+            part, meta = bsblc_mi.read_exr(tmp_path / f"cb.{name}.exr")
+            assert meta["strategy"] == name and meta["spp"] == "3"
+            total = total + part
+        np.testing.assert_allclose(total, image, rtol=1e-4, atol=1e-5 * image.max())
+
+
 def test_render_scene_integrator_default_spp_and_log(tmp_path):
     out = tmp_path / "cb.exr"
     proc = bsblc("render", CORNELL, "-o", str(out), *SMALL, "-D", "spp=3")

@@ -119,6 +119,25 @@ def test_integrator_with_aovs_renders_progressively():
         assert result.passes == 3 and np.all(np.isfinite(result.image)) and result.image.any()
 
 
+def test_strategy_images_are_averaged_over_the_passes():
+    """An lvc_bpt render's per-strategy images (strategy_images, st_images) come back as the
+    means of the passes, as the image does: equal to separate renders' images, averaged."""
+    scene = mi.load_file(CORNELL, res=16, max_depth=3)
+    integ = mi.load_dict({"type": "lvc_bpt", "max_depth": 3, "strategy_images": True,
+                          "st_images": True})
+    result = bsblc_mi.render_progressive(scene, integrator=integ, spp=3, seed=4)
+    separate = {}
+    for seed in (4, 5, 6):
+        mi.render(scene, integrator=integ, spp=1, seed=seed)
+        for key, value in {**integ.strategy_images, **integ.st_images}.items():
+            separate[key] = separate.get(key, 0.0) + np.asarray(value, dtype=np.float64) / 3
+    assert set(result.strategy_images) == set(separate) and len(separate) > 4
+    for key, value in separate.items():
+        np.testing.assert_allclose(result.strategy_images[key], value, rtol=1e-6, atol=1e-7,
+                                   err_msg=key)
+    assert not bsblc_mi.render_progressive(scene, spp=1).strategy_images  # path has none
+
+
 def test_last_pass_completes_spp(scene):
     result = bsblc_mi.render_progressive(scene, spp=5, spp_per_pass=2, seed=0)
     assert (result.spp, result.passes, result.seeds, result.spp_per_pass) == (5, 3, [0, 1, 2], 2)
