@@ -358,8 +358,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
        - Keep one image per pair ``(s, t)`` of light and eye subpath vertices (pbrt's strategy
          images: ``s = 0`` emitter hits, ``s = 1`` NEE, ``t = 1`` light tracing, the rest
          cache connections) of the last render in ``integrator.st_images``, keyed
-         ``"s{s}_t{t}"``; they add up to the returned image. Needs ``max_depth`` from 1 to 12
-         (an image per pair: ``max_depth (max_depth + 3) / 2 - 1`` of them). (Default: false)
+         ``"s{s}_t{t}"``; they add up to the returned image (alpha is in ``s0_t2``). Needs
+         ``max_depth`` from 1 to 12 (an image per pair: ``max_depth (max_depth + 3) / 2 - 1``
+         of them). (Default: false)
      * - debug_technique
        - |string|
        - Validation aid: render with this one strategy alone, unweighted (MIS off). Each of
@@ -873,7 +874,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         value = self.discard_nonfinite(value, active)
         film = sensor.film()
         if self.keep_st_images:  # (s, 1): s - 1 segments from the light to the vertex
-            s = cache.vertices.gather(lanes, lanes < size).path_length + 1
+            s = cache.vertices.gather(lanes, active).path_length + 1  # (no size literal)
             pos = uv + mi.Vector2f(film.crop_offset())
             blocks = {pair: block for pair, block in self._st_blocks.items() if pair[1] == 1}
             with in_lane_order(list(blocks.values()), pos, value, active, s):
@@ -1003,6 +1004,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             "eye_subpaths", table)(scene, sensor, table, cache.vertices, inputs, view,
                                    float(time), self._recording_key())
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
+        if self.keep_st_images:  # (discarded as the sums below: the lane's whole strategy)
+            bad = {k: ~dr.all(dr.isfinite(v)) for k, v in contributions.items()}
+            self.put_eye_st_images(st_sums, pos, wavelengths, alpha, bad)
         for key, value in contributions.items():
             contributions[key] = self.discard_nonfinite(value, mi.Bool(True))
         if "bslc" in eye_blocks:
@@ -1019,26 +1023,28 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 # Alpha in one block only: the images are added (develop_blocks).
                 eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
                                     alpha=alpha if i == 0 else 0.0)
-        if self.keep_st_images:
-            self.put_eye_st_images(st_sums, pos, wavelengths)
         if self.technique is not None:
             self.roulette_connections(scene, cache, size, *records, pos, wavelengths, time,
                                       pass_seed, eye_blocks.get("bslc", eye_blocks.get("all")),
                                       stats)
 
-    def put_eye_st_images(self, st_sums: mi.Float, pos: mi.Point2f, wavelengths) -> None:
-        """Puts the eye kernel's per-pair sums into the blocks of ``st_images``."""
+    def put_eye_st_images(self, st_sums: mi.Float, pos: mi.Point2f, wavelengths,
+                          alpha: mi.Float, bad: dict) -> None:
+        """Puts the eye kernel's per-pair sums into the blocks of ``st_images``, without the
+        lanes whose strategy sum the image discards (``bad``: non-finite, discard_nonfinite);
+        the film's alpha goes into the ``(0, 2)`` image (the image's, in one block only)."""
         channels, n = dr.size_v(mi.Spectrum), dr.width(pos)
         lane = dr.arange(mi.UInt32, n)
-        st_sums = dr.select(dr.isfinite(st_sums), st_sums, 0.0)  # as discard_nonfinite
         blocks = [(pair, block) for pair, block in self._st_blocks.items() if pair[1] >= 2]
-        with (in_lane_order([b for _, b in blocks], pos, st_sums)
+        with (in_lane_order([b for _, b in blocks], pos, st_sums, alpha, *bad.values())
               if filter_overlaps(blocks[0][1]) else contextlib.nullcontext()):
             for (s, t), block in blocks:
                 base = (eye_st_slot(s, t) * n + lane) * channels
                 value = mi.Spectrum(*[dr.gather(mi.Float, st_sums, base + c)
                                       for c in range(channels)])
-                block.put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0, alpha=0.0)
+                discarded = bad["emitter_hit" if s == 0 else "nee" if s == 1 else "connection"]
+                block.put(pos=pos, wavelengths=wavelengths, value=dr.select(discarded, 0.0, value),
+                          weight=1.0, alpha=alpha if (s, t) == (0, 2) else 0.0)
 
     def put_st_connections(self, value: mi.Spectrum, s: mi.UInt32, t: mi.UInt32,
                            pos: mi.Point2f, wavelengths) -> None:

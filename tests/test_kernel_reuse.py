@@ -18,8 +18,10 @@ from bsblc_mi.search import group_starts, lower_bound
 SCENES = os.path.join(os.path.dirname(__file__), os.pardir, "examples", "scenes")
 
 
-@pytest.mark.parametrize("params", [{"type": "lvc_bpt"}, {"type": "bslc_bpt", "bslc_c": 0.05}],
-                         ids=["lvc_bpt", "bslc_bpt"])
+@pytest.mark.parametrize("params", [{"type": "lvc_bpt"}, {"type": "bslc_bpt", "bslc_c": 0.05},
+                                    {"type": "bslc_bpt", "bslc_c": 0.05, "st_images": True,
+                                     "strategy_images": True}],
+                         ids=["lvc_bpt", "bslc_bpt", "bslc_bpt st_images"])
 def test_passes_compile_no_new_kernels(params):
     scene = mi.load_file(os.path.join(SCENES, "glossy_caustic.xml"), res=24, alpha=0.01,
                          max_depth=6)

@@ -937,6 +937,23 @@ def test_st_images_add_up_to_the_image(kind):
         assert integ.last_stats["accepted"] > 0 and tech["bslc"].max() > 0
 
 
+def test_st_images_discard_what_the_image_discards():
+    """A lane's non-finite strategy sum is discarded whole (discard_nonfinite): its (s, t)
+    images drop the same lanes, so they still add up (they kept the finite channels), and
+    alpha is in the (0, 2) image only."""
+    scene_dict = diffuse_box(res=16, spp=2)
+    scene_dict["sensor"]["film"]["pixel_format"] = "rgba"
+    scene_dict["light"]["emitter"]["radiance"] = {"type": "rgb", "value": [float("inf"), 2, 1]}
+    scene = mi.load_dict(scene_dict)
+    integ = load_integrator("lvc_bpt", max_depth=4, st_images=True)
+    image = np.asarray(mi.render(scene, integrator=integ, spp=2, seed=1), dtype=np.float64)
+    assert integ.last_stats["nonfinite_samples"] > 0 and np.isfinite(image).all()
+    st = {k: np.asarray(v, dtype=np.float64) for k, v in integ.st_images.items()}
+    np.testing.assert_allclose(sum(st.values()), image, atol=1e-6 * image.max())
+    assert st["s0_t2"][..., 3].max() == 1.0
+    assert all(v[..., 3].max() == 0 for k, v in st.items() if k != "s0_t2")
+
+
 @pytest.mark.parametrize("length", [2, 3])
 def test_st_images_of_a_path_length_match_path(length):
     """The st_images of paths of ``length`` segments (s + t - 1) add up to what Mitsuba's path
