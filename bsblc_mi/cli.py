@@ -352,7 +352,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"bsblc_mi {__version__}, mitsuba {mi.__version__}, drjit {dr.__version__}")
     print(f"libLLVM: {'.'.join(map(str, version)) if version else 'not found'}"
           + (f" (unusable: {llvm_problem()})" if llvm_problem() else ""))
-    print(f"JIT variants: {', '.join(v for v in mi.variants() if is_jit_variant(v))}")
+    print("variants for the integrators: "
+          + ", ".join(v for v in mi.variants() if is_jit_variant(v) and "polarized" not in v))
     print(f"integrators: {', '.join(available_integrators()) or '(none yet)'}")
     return 0
 

@@ -48,11 +48,12 @@ VARIANT_INDEPENDENT_MODULES = frozenset({
     "bsblc_mi.testing",
 })
 
-SUPPORTED_VARIANTS_TEXT = "the JIT variants llvm_ad_* and cuda_ad_* (e.g. llvm_ad_rgb, cuda_ad_rgb)"
+SUPPORTED_VARIANTS_TEXT = ("the JIT variants llvm_ad_* and cuda_ad_* without polarization "
+                           "(e.g. llvm_ad_rgb, llvm_ad_spectral, cuda_ad_rgb)")
 
 
 class UnsupportedVariantError(ValueError):
-    """bsblc_mi was used under a variant it does not support (a scalar one)."""
+    """bsblc_mi was used under a variant it does not support (a scalar or polarized one)."""
 
 
 def is_jit_variant(variant: Optional[str]) -> bool:
@@ -77,6 +78,12 @@ def variant_problem(variant: Optional[str]) -> Optional[Tuple[type, str]]:
         return UnsupportedVariantError, (
             f"bsblc_mi does not support the variant '{variant}'; its integrators need one of "
             f"{SUPPORTED_VARIANTS_TEXT}")
+    if "polarized" in variant:
+        # (Their light vertex cache stores a spectrum per vertex, not a Mueller matrix: a
+        # render failed inside Dr.Jit with no message that said why.)
+        return UnsupportedVariantError, (
+            f"bsblc_mi does not support the polarized variant '{variant}': its integrators "
+            f"carry unpolarized radiance; use one of {SUPPORTED_VARIANTS_TEXT}")
     if variant.startswith("llvm_"):
         problem = llvm_problem()
         if problem is not None:

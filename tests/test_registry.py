@@ -189,6 +189,25 @@ def test_scalar_variant_at_import_raises(dummy_dir):
     assert "scalar_rgb" in out and "llvm_ad_" in out and "cuda_ad_" in out
 
 
+def test_polarized_variant_is_named(dummy_dir):
+    """A polarized variant (the integrators carry unpolarized radiance) gives the clear error
+    when the integrator is made, instead of a failure inside Dr.Jit during the render."""
+    out = check_ok(run_script('''
+    import bsblc_mi
+    mi.set_variant("llvm_ad_mono_polarized")
+    try:
+        mi.load_dict({"type": "lvc_bpt"})
+    except RuntimeError as e:
+        print("LOAD", "UnsupportedVariantError" in str(e), "polarized" in str(e))
+    try:
+        bsblc_mi.require_jit_variant()
+    except bsblc_mi.UnsupportedVariantError as e:
+        print("REQUIRE", e)
+    ''', dummy_dir))
+    assert "LOAD True True" in out
+    assert "REQUIRE bsblc_mi does not support the polarized variant" in out
+
+
 def test_scalar_variant_after_import(dummy_dir):
     """After import, switching to a scalar variant does not break mi.set_variant; instantiating
     the integrator (from a dict or XML, or directly) then raises the clear error."""
