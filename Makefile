@@ -50,7 +50,7 @@ install: $(if $(filter $(VENV)/bin/python,$(PYTHON)),$(VENV)/bin/python)
 
 example: setup
 	$(PYTHON) -m bsblc_mi render examples/scenes/cornell_box.xml --integrator $(EXAMPLE_INTEGRATOR) \
-	  --spp 16 -o out/cornell_$(EXAMPLE_INTEGRATOR).exr
+	  --param max_depth=8 --spp 16 -o out/cornell_$(EXAMPLE_INTEGRATOR).exr
 
 test: setup
 	$(PYTHON) -m pytest

@@ -410,10 +410,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     # --- description -------------------------------------------------------------------------
     def params(self) -> dict:
+        """Every parameter (``str(integrator)``, the EXR header's ``integrator_params``)."""
         return {"max_depth": self.max_depth, "rr_depth": self.rr_depth,
                 "hide_emitters": self.hide_emitters, "light_paths": self.light_paths,
                 "memory_budget_mb": self.memory_budget_mb,
-                "mis": self.mis_kind}
+                "mis": self.mis_kind, "strategy_images": self.keep_strategy_images,
+                "st_images": self.keep_st_images, "debug_technique": self.debug_technique}
 
     def to_string(self) -> str:
         inner = ", ".join(f"{k}={v}" for k, v in self.params().items())

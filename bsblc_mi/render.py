@@ -87,6 +87,7 @@ class ProgressiveResult:
             "interrupted": self.interrupted,
             "variant": mi.variant(),
             "mitsuba_version": mi.__version__,
+            "drjit_version": dr.__version__,
             "bsblc_mi_version": __version__,
         }
         meta.update({f"stats.{k}": v for k, v in self.stats.items()})

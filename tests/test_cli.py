@@ -10,6 +10,7 @@ import sys
 import time
 import types
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
@@ -61,7 +62,10 @@ def test_render_writes_strategy_images(tmp_path):
                  "--param", "max_depth=3", "--param", "strategy_images=true",
                  "--param", "st_images=true", "--spp", "3", "--variant", mi.variant())
     assert proc.returncode == 0, proc.stderr
-    image = bsblc_mi.read_exr(out)[0]
+    image, meta = bsblc_mi.read_exr(out)
+    # the header records every parameter, the debug ones too, and Dr.Jit's version
+    assert "st_images=True" in meta["integrator_params"], meta["integrator_params"]
+    assert meta["drjit_version"] == dr.__version__
     strategies = ("emitter_hit", "nee", "connection", "light_tracing")
     pairs = [f"s{s}_t{t}" for s, t in bsblc_mi.lvc_bpt.st_pairs(3)]
     assert f"wrote {len(strategies) + len(pairs)} strategy images" in proc.stdout
