@@ -9,7 +9,6 @@ acceptance ``xi < P`` and the contribution follow in one Dr.Jit kernel, shared b
 """
 from __future__ import annotations
 
-import contextlib
 import time as _time
 
 import drjit as dr
@@ -18,7 +17,7 @@ import mitsuba as mi
 from . import light_bvh as _bvh
 from .bslc import LOBES, BSLCTechnique
 from .lobe import EyeLobe
-from .lvc_bpt import (STRATEGIES, LVCBPTIntegrator, filter_overlaps, in_lane_order,
+from .lvc_bpt import (STRATEGIES, LVCBPTIntegrator, one_sample_per_pixel_in_order,
                       sum_per_group)
 from .rays import scene_bounds
 
@@ -225,8 +224,7 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         # Candidates are sorted by eye vertex: one fixed-order sum and one add per vertex.
         per_eye, _ = sum_per_group(value, cand.eye, m)
         pixel_pos = dr.gather(mi.Point2f, pos, lanes)
-        with (in_lane_order([block], pixel_pos, per_eye) if filter_overlaps(block)
-              else contextlib.nullcontext()):
+        with one_sample_per_pixel_in_order([block], pixel_pos, per_eye):
             block.put(pos=pixel_pos, wavelengths=wavelengths, value=per_eye, weight=0.0,
                       alpha=0.0)
         n_acc = int(accepted[0])

@@ -25,8 +25,8 @@ import mitsuba as mi
 
 from . import __version__
 from ._llvm import UnusableLLVMError, check_llvm, llvm_problem, llvm_version
-from .registry import (UnsupportedVariantError, available_integrators, is_jit_variant,
-                       SUPPORTED_VARIANTS_TEXT)
+from .registry import (UnsupportedVariantError, available_integrators, integrators_run_on,
+                       is_jit_variant, SUPPORTED_VARIANTS_TEXT)
 from .render import PassInfo, render_progressive, write_exr
 
 DEFAULT_VARIANT = "llvm_ad_rgb"
@@ -353,7 +353,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"libLLVM: {'.'.join(map(str, version)) if version else 'not found'}"
           + (f" (unusable: {llvm_problem()})" if llvm_problem() else ""))
     print("variants for the integrators: "
-          + ", ".join(v for v in mi.variants() if is_jit_variant(v) and "polarized" not in v))
+          + ", ".join(v for v in mi.variants() if integrators_run_on(v)))
     print(f"integrators: {', '.join(available_integrators()) or '(none yet)'}")
     return 0
 

@@ -168,11 +168,13 @@ def in_lane_order(blocks: list, *inputs):
 _ONE_THREAD = threading.RLock()  # (re-entrant: in_lane_order may nest)
 
 
-def filter_overlaps(block: mi.ImageBlock) -> bool:
-    """Whether ``block``'s filter adds a sample into several pixels (any but a box): then one
-    sample per pixel still makes adds of several samples into one pixel."""
-    rfilter = block.rfilter()  # None: Mitsuba's own short cut for a box
-    return rfilter is not None and rfilter.class_name() != "BoxFilter"
+def one_sample_per_pixel_in_order(blocks: list, *inputs):
+    """``in_lane_order`` for puts of one sample per pixel, where the blocks' filter adds a
+    sample into several pixels (any but a box), and nothing to do for a box filter."""
+    rfilter = blocks[0].rfilter()  # None: Mitsuba's own short cut for a box
+    if rfilter is None or rfilter.class_name() == "BoxFilter":
+        return contextlib.nullcontext()
+    return in_lane_order(blocks, *inputs)
 
 
 @dr.syntax
@@ -560,8 +562,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             images = self.developed_strategies(
                 film, {p: b for p, b in self._st_blocks.items() if p[1] >= 2},
                 {p: b for p, b in self._st_blocks.items() if p[1] == 1}, passes, coverage)
-            self.st_images = {f"s{s}_t{t}": image for (s, t), image in sorted(
-                images.items(), key=lambda item: (item[0][0] + item[0][1], item[0][0]))}
+            self.st_images = {f"s{s}_t{t}": images[s, t] for s, t in self._st_blocks}
         store_raw(film, combined_raw(eye_raws, splat_raw, splat_scale), eye_raws[0].shape[2])
         return film.develop()
 
@@ -875,28 +876,25 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             self._lp, self._recording_key())
         value = self.discard_nonfinite(value, active)
         film = sensor.film()
+        pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
         if self.keep_st_images:  # (s, 1): s - 1 segments from the light to the vertex
             s = cache.vertices.gather(lanes, active).path_length + 1  # (no size literal)
-            pos = uv + mi.Vector2f(film.crop_offset())
             blocks = {pair: block for pair, block in self._st_blocks.items() if pair[1] == 1}
             with in_lane_order(list(blocks.values()), pos, value, active, s):
                 for (s_pair, _), block in blocks.items():
                     block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
                               alpha=0.0, active=active & (s == s_pair))
-        if dr.backend_v(value) == dr.JitBackend.LLVM:
-            # One thread adds the splats, in cache order, with any filter: 0.2 ms for 48 k
-            # splats at 128x128 (5.8 ms for 765 k at 512x512) against 1.2 (18) ms for the sort
-            # of splat_in_order.
-            pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
+        on_gpu = dr.backend_v(value) != dr.JitBackend.LLVM
+        if on_gpu and film.rfilter().class_name() == "BoxFilter":
+            self.splat_in_order(splat_block, film, uv, value, wavelengths, active)
+        else:
+            # On the CPU one thread adds the splats, in cache order, with any filter: 0.2 ms
+            # for 48 k splats at 128x128 (5.8 ms for 765 k at 512x512) against 1.2 (18) ms for
+            # the sort of splat_in_order. (A wider filter on the GPU: atomic adds, the same
+            # image up to the order of float additions.)
             with in_lane_order([splat_block], pos, value, active):
                 splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
                                 alpha=0.0, active=active)
-        elif film.rfilter().class_name() == "BoxFilter":
-            self.splat_in_order(splat_block, film, uv, value, wavelengths, active)
-        else:  # atomic adds: the same image up to the order of float additions
-            pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
-            splat_block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
-                            alpha=0.0, active=active)
 
     def camera_splats(self, scene, sensor, table, vertices, lanes, size, seed, wavelengths,
                       wav_weight, time, light_per_eye, key):
@@ -1018,9 +1016,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             contributions = {"all": contributions["emitter_hit"] + contributions["nee"]
                              + contributions["connection"]}
         # Each pixel's one sample: wider filters than a box add neighbours into one pixel.
-        blocks = list(eye_blocks.values())
-        with (in_lane_order(blocks, pos, alpha, *contributions.values())
-              if filter_overlaps(blocks[0]) else contextlib.nullcontext()):
+        with one_sample_per_pixel_in_order(list(eye_blocks.values()), pos, alpha,
+                                           *contributions.values()):
             for i, (key, value) in enumerate(contributions.items()):
                 # Alpha in one block only: the images are added (develop_blocks).
                 eye_blocks[key].put(pos=pos, wavelengths=wavelengths, value=value, weight=1.0,
@@ -1037,10 +1034,10 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         the film's alpha goes into the ``(0, 2)`` image (the image's, in one block only)."""
         channels, n = dr.size_v(mi.Spectrum), dr.width(pos)
         lane = dr.arange(mi.UInt32, n)
-        blocks = [(pair, block) for pair, block in self._st_blocks.items() if pair[1] >= 2]
-        with (in_lane_order([b for _, b in blocks], pos, st_sums, alpha, *bad.values())
-              if filter_overlaps(blocks[0][1]) else contextlib.nullcontext()):
-            for (s, t), block in blocks:
+        blocks = {pair: block for pair, block in self._st_blocks.items() if pair[1] >= 2}
+        with one_sample_per_pixel_in_order(list(blocks.values()), pos, st_sums, alpha,
+                                           *bad.values()):
+            for (s, t), block in blocks.items():
                 base = (eye_st_slot(s, t) * n + lane) * channels
                 value = mi.Spectrum(*[dr.gather(mi.Float, st_sums, base + c)
                                       for c in range(channels)])

@@ -61,6 +61,13 @@ def is_jit_variant(variant: Optional[str]) -> bool:
     return variant is not None and variant.startswith(("llvm_", "cuda_"))
 
 
+def integrators_run_on(variant: Optional[str]) -> bool:
+    """Whether the package's integrators can run under ``variant`` (libLLVM aside): a JIT
+    variant without polarization (their light vertex cache stores a spectrum per vertex, not a
+    Mueller matrix)."""
+    return is_jit_variant(variant) and "polarized" not in variant
+
+
 def variant_problem(variant: Optional[str]) -> Optional[Tuple[type, str]]:
     """Why the package's integrators cannot run under ``variant``.
 
@@ -78,9 +85,7 @@ def variant_problem(variant: Optional[str]) -> Optional[Tuple[type, str]]:
         return UnsupportedVariantError, (
             f"bsblc_mi does not support the variant '{variant}'; its integrators need one of "
             f"{SUPPORTED_VARIANTS_TEXT}")
-    if "polarized" in variant:
-        # (Their light vertex cache stores a spectrum per vertex, not a Mueller matrix: a
-        # render failed inside Dr.Jit with no message that said why.)
+    if not integrators_run_on(variant):  # (a render failed inside Dr.Jit, saying nothing)
         return UnsupportedVariantError, (
             f"bsblc_mi does not support the polarized variant '{variant}': its integrators "
             f"carry unpolarized radiance; use one of {SUPPORTED_VARIANTS_TEXT}")

@@ -252,6 +252,11 @@ def _strategy_images(integrator: mi.Integrator) -> Dict[str, Any]:
     return images
 
 
+def _add(total, value, spp: int):
+    """``total + spp * value`` on the device (``value * spp`` for the first pass's)."""
+    return value * spp if total is None else total + value * spp
+
+
 def _host_mean(total, spp: int, shape: tuple) -> np.ndarray:
     """The float64 sum ``total`` over ``spp``, rounded once to float32, as an image."""
     image = np.asarray(mi.Float(total / spp), dtype=np.float32).reshape(shape)
@@ -341,16 +346,14 @@ def render_progressive(scene: mi.Scene,
             image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
                               spp=pass_spp, seed=pass_seed)
             shape = tuple(image.shape)
-            image = mi.Float64(image.array) * pass_spp
-            new_total = image if total is None else total + image
-            storage, storage_shape = (_normalized_storage(film) if film_mean
-                                      else (None, None))
-            new_storage = (None if storage is None or (seeds and storage_total is None)
-                           else storage * pass_spp + (0.0 if storage_total is None
-                                                      else storage_total))
-            new_strategies = {
-                key: mi.Float64(value.array) * pass_spp + strategy_totals.get(key, 0.0)
-                for key, value in _strategy_images(integrator).items()}
+            new_total = _add(total, mi.Float64(image.array), pass_spp)
+            if film_mean:
+                storage, storage_shape = _normalized_storage(film)
+                film_mean = storage is not None  # (a film without one once: never stored)
+            new_storage = _add(storage_total, storage, pass_spp) if film_mean else None
+            new_strategies = {key: _add(strategy_totals.get(key), mi.Float64(value.array),
+                                        pass_spp)
+                              for key, value in _strategy_images(integrator).items()}
             dr.eval(new_total, new_storage, new_strategies)
             # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
             total, storage_total, strategy_totals, spp_done, seeds = (

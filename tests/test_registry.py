@@ -189,34 +189,21 @@ def test_scalar_variant_at_import_raises(dummy_dir):
     assert "scalar_rgb" in out and "llvm_ad_" in out and "cuda_ad_" in out
 
 
-def test_polarized_variant_is_named(dummy_dir):
-    """A polarized variant (the integrators carry unpolarized radiance) gives the clear error
-    when the integrator is made, instead of a failure inside Dr.Jit during the render."""
-    out = check_ok(run_script('''
-    import bsblc_mi
-    mi.set_variant("llvm_ad_mono_polarized")
+@pytest.mark.parametrize("variant, message", [
+    ("scalar_rgb", "does not support the variant 'scalar_rgb'"),
+    # the integrators carry unpolarized radiance: a render failed inside Dr.Jit before
+    ("llvm_ad_mono_polarized", "does not support the polarized variant 'llvm_ad_mono_polarized'"),
+])
+def test_unsupported_variant_after_import(dummy_dir, variant, message):
+    """After import, switching to an unsupported variant does not break mi.set_variant;
+    instantiating the integrator (from a dict or XML, or directly) then raises the clear error
+    that names the usable variants."""
+    out = check_ok(run_script(f'''
+    mi.set_variant("{variant}")                   # must not raise
     try:
-        mi.load_dict({"type": "lvc_bpt"})
+        mi.load_dict({{"type": "dummy_bpt"}})
     except RuntimeError as e:
-        print("LOAD", "UnsupportedVariantError" in str(e), "polarized" in str(e))
-    try:
-        bsblc_mi.require_jit_variant()
-    except bsblc_mi.UnsupportedVariantError as e:
-        print("REQUIRE", e)
-    ''', dummy_dir))
-    assert "LOAD True True" in out
-    assert "REQUIRE bsblc_mi does not support the polarized variant" in out
-
-
-def test_scalar_variant_after_import(dummy_dir):
-    """After import, switching to a scalar variant does not break mi.set_variant; instantiating
-    the integrator (from a dict or XML, or directly) then raises the clear error."""
-    out = check_ok(run_script('''
-    mi.set_variant("scalar_rgb")                   # must not raise
-    try:
-        mi.load_dict({"type": "dummy_bpt"})
-    except RuntimeError as e:
-        print("LOAD", "UnsupportedVariantError" in str(e), "llvm_ad_" in str(e))
+        print("LOAD", "UnsupportedVariantError" in str(e), "llvm_ad_rgb" in str(e))
     try:
         bsblc_mi.require_jit_variant()
     except bsblc_mi.UnsupportedVariantError as e:
@@ -225,7 +212,7 @@ def test_scalar_variant_after_import(dummy_dir):
     print("BACK", type(mi.load_string(SCENE_XML).integrator()).__name__)
     ''', dummy_dir, dummy=True))
     assert "LOAD True True" in out
-    assert "REQUIRE bsblc_mi does not support the variant 'scalar_rgb'" in out
+    assert f"REQUIRE bsblc_mi {message}" in out
     assert "BACK DummyIntegrator" in out
 
 
