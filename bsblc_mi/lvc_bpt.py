@@ -291,6 +291,11 @@ def _frozen_method(owner, name: str, stale=None):
     return call
 
 
+#: Lanes whose cache connections read consecutive vertices (``cache_pick``): a CPU packet.
+PICK_RUN_BITS = 4
+PICK_RUN = 1 << PICK_RUN_BITS
+
+
 def splat_launch_width(size: int) -> int:
     """Lanes of the light-tracing kernel for a cache of ``size`` vertices: the size rounded up
     as the cache's order is (``round_up_coarse``), so that its inputs' widths, which Dr.Jit's
@@ -1282,10 +1287,17 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     def cache_pick(seed: mi.UInt32, lane: mi.UInt32, depth: mi.UInt32, k: mi.UInt32,
                    count: mi.UInt32) -> mi.UInt32:
         """Cache vertex of connection ``k`` at eye depth ``depth`` of ``lane``, drawn uniformly
-        among the first ``count`` [ALGORITHM.md 1]: ``floor(hash count / 2^32)`` (``mul_hi``),
-        uniform to 2^-32 at any count, where a float32 ``u count`` would skip indices above
-        2^24 (a 16 M-vertex cache)."""
-        return dr.mul_hi(_rng.hash4(seed, lane, depth, k), count)
+        among the first ``count`` [ALGORITHM.md 1].
+
+        A run of ``PICK_RUN`` consecutive lanes (pixels) reads consecutive vertices from one
+        uniform start ``floor(hash count / 2^32)`` (``mul_hi``: uniform to 2^-32 at any count,
+        where a float32 ``u count`` would skip indices above 2^24): each lane's pick is still
+        uniform and independent of everything else of its own path, so every pixel's estimate
+        has the same distribution as with independent picks (and the image the same expected
+        squared error), while a packet's record reads fall on a few cache lines instead of 16
+        scattered ones (2 to 5% of a cornell_box pass at 256x256 and 512x512)."""
+        base = dr.mul_hi(_rng.hash4(seed, lane >> PICK_RUN_BITS, depth, k), count)
+        return (base + (lane & (PICK_RUN - 1))) % dr.maximum(count, 1)  # (count 0: no read)
 
     def roulette_connections(self, scene, cache, size, eye_records, eye_alpha, eye_ok, pos,
                              wavelengths, time, pass_seed, block, stats) -> None:

@@ -1089,11 +1089,13 @@ def test_light_tracing_kernel_is_traced_where_a_replay_would_return_stale_sizes(
 def test_cache_picks_are_uniform(size):
     """The connection's cache index is uniform on [0, |C|) at any cache size: chi-square over
     equal bins of 2^18 picks, and, above 2^24 vertices (where a float32 ``u |C|`` only yields
-    multiples of 2 or 4), every residue mod 4 as often."""
+    multiples of 2 or 4), every residue mod 4 as often. One lane per run of PICK_RUN (whose
+    lanes read consecutive vertices), so that the picks are independent."""
+    from bsblc_mi.lvc_bpt import PICK_RUN
     n = 2**18
-    lane = dr.arange(mi.UInt32, n)
-    j = LVCBPTIntegrator.cache_pick(dr.opaque(mi.UInt32, 1234), lane, mi.UInt32(lane // 4096),
-                                    mi.UInt32(lane % 3), dr.opaque(mi.UInt32, size))
+    i = dr.arange(mi.UInt32, n)
+    j = LVCBPTIntegrator.cache_pick(dr.opaque(mi.UInt32, 1234), i * PICK_RUN, mi.UInt32(i // 4096),
+                                    mi.UInt32(i % 3), dr.opaque(mi.UInt32, size))
     j = np.asarray(j, np.int64)
     assert j.min() >= 0 and j.max() < size
     bins = min(size, 16)
@@ -1104,6 +1106,28 @@ def test_cache_picks_are_uniform(size):
     if size > 2**24:
         residues = np.bincount(j % 4, minlength=4) / n
         assert np.all(np.abs(residues - 0.25) < 0.01), residues
+
+
+@pytest.mark.parametrize("size", [7, 1000])
+def test_cache_picks_of_a_run_are_consecutive_and_each_uniform(size):
+    """A run of PICK_RUN lanes reads consecutive vertices (mod the count) from one start, and
+    every lane's pick, taken alone over many runs, is uniform on [0, |C|): chi-square per lane
+    offset, so that no offset favours low or high indices (the wrap-around included)."""
+    from bsblc_mi.lvc_bpt import PICK_RUN
+    runs = 2**14
+    lane = dr.arange(mi.UInt32, runs * PICK_RUN)
+    j = np.asarray(LVCBPTIntegrator.cache_pick(dr.opaque(mi.UInt32, 99), lane, mi.UInt32(2),
+                                               mi.UInt32(1), dr.opaque(mi.UInt32, size)),
+                   np.int64).reshape(runs, PICK_RUN)
+    assert j.min() >= 0 and j.max() < size
+    np.testing.assert_array_equal(j, (j[:, :1] + np.arange(PICK_RUN)) % size)
+    assert len(np.unique(j[:, 0])) > min(size, runs) // 2  # the starts differ between runs
+    bins = min(size, 16)
+    expected = np.bincount(np.arange(size) * bins // size, minlength=bins) / size * runs
+    for offset in (0, 5, PICK_RUN - 1):
+        counts = np.bincount(j[:, offset] * bins // size, minlength=bins)
+        chi2 = float(((counts - expected) ** 2 / expected).sum())
+        assert chi2 < {6: 22.5, 15: 37.7}[bins - 1], (offset, counts)  # p = 0.001
 
 
 @pytest.mark.parametrize("max_depth", [4, 7, -1])
