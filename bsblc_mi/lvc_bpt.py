@@ -47,6 +47,7 @@ from .lobe import EyeLobe
 from .rays import (camera_sees, emission_origin, near_clip_point, offset_floor,
                    past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
 from .search import group_starts
+from .thin_lens import kernel_camera
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
                       sampler_warnings, vertex_layout)
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
@@ -512,6 +513,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             vars(self._frozen_for[2]).update(vars(table))  # fresh values, same object
         if self._frozen_for is not None:
             table = self._frozen_for[2]
+        # What the kernels sample the camera through (a thin lens rebuilt so that Dr.Jit can
+        # record them, thin_lens.py), from the sensor's parameters at this call.
+        self._camera = kernel_camera(sensor)
         film.prepare([])
         eye_strategies = [s for s in self.strategies() if s != "light_tracing"]
         eye_blocks = {k: film.create_block() for k in
@@ -876,7 +880,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         lanes = dr.arange(mi.UInt32, splat_launch_width(size))
         dr.make_opaque(lanes)
         uv, value, active = self._kernel("camera_splats", table)(
-            scene, sensor, table, cache.vertices, lanes, dr.opaque(mi.UInt32, size),
+            scene, self._camera, table, cache.vertices, lanes, dr.opaque(mi.UInt32, size),
             dr.opaque(mi.UInt32, pass_seed ^ 0x63616D65), wavelengths, wav_weight, float(time),
             self._lp, self._recording_key())
         value = self.discard_nonfinite(value, active)
@@ -1006,7 +1010,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         view = (*map(int, eye_sample_region(film)), int(width), int(height),
                 *map(int, film.crop_offset()))
         pos, wavelengths, alpha, L_hit, L_nee, L_conn, records, st_sums = self._kernel(
-            "eye_subpaths", table)(scene, sensor, table, cache.vertices, inputs, view,
+            "eye_subpaths", table)(scene, self._camera, table, cache.vertices, inputs, view,
                                    float(time), self._recording_key())
         contributions = {"emitter_hit": L_hit, "nee": L_nee, "connection": L_conn}
         if self.keep_st_images:  # (discarded as the sums below: the lane's whole strategy)

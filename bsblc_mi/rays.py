@@ -127,8 +127,7 @@ def near_clip_point(sensor: mi.Sensor, lens: mi.Point3f, p: mi.Point3f) -> mi.Po
     """Where the segment from ``p`` to the camera's lens point ``lens`` crosses the camera's
     near clip plane (``near_clip`` along its viewing axis), where Mitsuba's camera rays start:
     a shadow ray toward the camera ends there."""
-    near = mi.traverse(sensor)["near_clip"]
-    near = float(near if isinstance(near, (int, float)) else dr.ravel(near)[0])
+    near = sensor.near_clip()
     axis = mi.Vector3f(dr.normalize(sensor.world_transform() @ mi.Vector3f(0, 0, 1)))
     d = dr.normalize(p - lens)
     cos = dr.dot(d, axis)
