@@ -103,8 +103,11 @@ class ThinLens:
         focus_p = lens + d * (self.focus / cos_theta)
         screen = mi.ProjectiveTransform4f(self.camera_to_sample) @ focus_p
         uv = mi.Point2f(screen.x, screen.y)
-        # (As the sensor's: no test against the clip planes.)
-        valid = mi.Bool(active) & (cos_theta > 0) & dr.all((uv >= 0) & (uv <= 1))
+        # Between the clip planes only: the camera rays span them, and so does the perspective
+        # camera's sample_direction. (Mitsuba's thin lens has no such test: light tracing
+        # splatted points nearer than its near clip, which no camera ray can see.)
+        valid = (mi.Bool(active) & (cos_theta > 0) & dr.all((uv >= 0) & (uv <= 1))
+                 & (local.z >= self.near) & (local.z <= self.far))
         to_world = mi.AffineTransform4f(self.to_world)
         ds = dr.zeros(mi.DirectionSample3f, dr.width(it.p))
         ds.p = to_world @ lens

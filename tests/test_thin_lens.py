@@ -51,7 +51,8 @@ def test_sample_ray_is_the_sensors():
 
 def test_sample_direction_is_the_sensors():
     """The camera connection of points in front of, beside and behind the camera, some nearer
-    than the near clip: the same points are valid (pdf > 0), and there the lens point, direction,
+    than the near clip: the same points are valid (pdf > 0) but for those nearer than the near
+    clip (only to the sensor), and there the lens point, direction,
     distance, image position, density and importance agree with the sensor's to float32
     rounding."""
     sensor = thin_lens_camera()
@@ -64,8 +65,13 @@ def test_sample_direction_is_the_sensors():
     aperture = mi.Point2f(uniform(rng, n, 0, 1), uniform(rng, n, 0, 1))
     theirs, w_theirs = sensor.sample_direction(it, aperture)
     ours, w_ours = lens.sample_direction(it, aperture)
-    valid = np.asarray(theirs.pdf) > 0
+    # Points nearer than the near clip, which no camera ray reaches, are invalid here and valid
+    # to Mitsuba's thin lens (its perspective camera excludes them as well).
+    depth = np.asarray(mi.AffineTransform4f(lens.to_local) @ it.p)[2]
+    clipped = depth < 0.5
+    valid = (np.asarray(theirs.pdf) > 0) & ~clipped
     assert 0.05 < valid.mean() < 0.95  # both kinds of points are tested
+    assert np.any((np.asarray(theirs.pdf) > 0) & clipped)
     np.testing.assert_array_equal(valid, np.asarray(ours.pdf) > 0)
     assert np.all(np.asarray(w_ours)[:, ~valid] == 0)
     for a, b, atol in ((theirs.p, ours.p, 1e-6), (theirs.d, ours.d, 1e-6),
@@ -106,3 +112,13 @@ def test_thin_lens_kernels_are_recorded_and_follow_the_parameters():
             "lvc_bpt", max_depth=4), spp=2, seed=3))
     assert not np.array_equal(changed, frozen[-1])
     np.testing.assert_array_equal(changed, reference)
+
+
+def test_thin_lens_with_a_deep_near_clip_matches_path():
+    """Inside a closed box, a near clip of 1.2 hides the walls next to the camera from its rays:
+    light tracing must not splat them either (with Mitsuba's thin lens it did)."""
+    from test_lvc_bpt import RES, SPP, compare
+    scene = diffuse_box(res=RES, spp=SPP, light_size=0.5, closed=True)
+    scene["sensor"].update({"type": "thinlens", "aperture_radius": 0.05, "focus_distance": 1.5,
+                            "near_clip": 1.2})
+    compare(mi.load_dict(scene), "path", "thin_lens_near_clip", max_depth=3)
