@@ -7,7 +7,8 @@ of every technique that can start a path at a light (ALGORITHM.md 2):
   solid angle), including the emitter pick probability;
 - ``direct_pdf``: the next-event density of the light point as seen from a receiver (solid angle
   for area and environment lights, the pick probability alone for delta-position lights);
-- whether the light is delta (point, spot, directional) and finite (not at infinity).
+- whether the light is delta (point, spot, directional, directional area) and finite (not at
+  infinity).
 
 Mitsuba's own sampling routines are used for every random decision (``sample_ray``,
 ``sample_emitter_direction``); this module only rebuilds the densities those routines imply, per
@@ -26,7 +27,7 @@ import numpy as np
 from .rays import SCENE_BOUNDS, scene_bounds
 
 # Emitter kinds of the table; anything else is rejected with a clear error.
-AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT = 0, 1, 2, 3, 4
+AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT, DIRECTIONAL_AREA = 0, 1, 2, 3, 4, 5
 
 _KIND_OF_CLASS = {
     "AreaLight": AREA,
@@ -38,6 +39,10 @@ _KIND_OF_CLASS = {
     # Sun and sky: an environment whose own sample_ray, pdf_direction and eval agree (tested
     # against path, light tracing alone as well); Mitsuba 3.9's timed_sunsky fails in its path.
     "SunskyEmitter": ENVIRONMENT,
+    # A shape that emits along its normal only (collimated): a point drawn by area, a delta
+    # direction. Neither an eye path nor NEE can reach it (Mitsuba's path renders it black):
+    # only light subpaths, with light tracing and the cache connections, carry its light.
+    "DirectionalArea": DIRECTIONAL_AREA,
 }
 
 
@@ -94,10 +99,16 @@ class EmitterTable:
             if name not in _KIND_OF_CLASS:
                 raise UnsupportedEmitterError(
                     f"emitter type '{name}' is not supported by the bidirectional integrators "
-                    f"(supported: area, point, spot, directional, constant, envmap, sunsky)")
+                    f"(supported: area, point, spot, directional, constant, envmap, sunsky, "
+                    f"directionalarea)")
             kind[i] = _KIND_OF_CLASS[name]
             weight[i] = float(e.sampling_weight()) / total_weight
-            if kind[i] == AREA:
+            if kind[i] == DIRECTIONAL_AREA and mi.is_spectral:
+                raise UnsupportedEmitterError(
+                    "a 'directionalarea' emitter is not supported in spectral variants: Mitsuba "
+                    "3.9 gives its radiance only at wavelengths it samples itself, and a pass "
+                    "shares one set of wavelengths; use an RGB variant (llvm_ad_rgb)")
+            if kind[i] in (AREA, DIRECTIONAL_AREA):
                 shape = e.get_shape()
                 try:
                     area = float(dr.sum(shape.surface_area())[0])
@@ -107,6 +118,8 @@ class EmitterTable:
                         f"Mitsuba cannot give its surface area ({error})") from None
                 # A zero-area light emits nothing: zero densities make its paths inactive.
                 inv_area[i] = 1.0 / area if area > 0 else 0.0
+                if kind[i] == DIRECTIONAL_AREA:
+                    continue
                 # A textured light samples its points by the texture (also for NEE, where
                 # Mitsuba's pdf_direction agrees with it), not by the shape.
                 textured[i] = int(mi.has_flag(e.flags(), mi.EmitterFlags.SpatiallyVarying))
@@ -216,6 +229,7 @@ class EmitterTable:
         pdf = dr.select(kind == POINT, 1.0 / (4.0 * dr.pi), pdf)
         pdf = dr.select(kind == SPOT, cone_pdf, pdf)
         pdf = dr.select(kind == DIRECTIONAL, inv_area, pdf)
+        pdf = dr.select(kind == DIRECTIONAL_AREA, inv_area, pdf)  # the point; a delta direction
         if self.environment is not None:
             pdf = dr.select(kind == ENVIRONMENT,
                             inv_area * self.env_direction_pdf(it_on_light, -d_out, active), pdf)
@@ -248,7 +262,8 @@ class EmitterTable:
                    active: mi.Bool) -> mi.Float:
         """Next-event density of the light point of ``ds`` seen from ``ref`` (pick included):
         solid angle for area and environment lights; the pick probability alone for delta lights,
-        whose position (or direction) is not sampled [ALGORITHM.md 2, SmallVCM ``directPdfW``]."""
+        whose position (or direction) is not sampled [ALGORITHM.md 2, SmallVCM ``directPdfW``];
+        0 for a directional area light, which NEE cannot sample."""
         kind, inv_area, _, pick = self.lookup(ds.emitter, active)
         nee = scene.pdf_emitter_direction(ref, ds, active & ((kind == AREA) | (kind == ENVIRONMENT)))
         if self.has_sphere:
@@ -257,7 +272,8 @@ class EmitterTable:
             sphere = active & (radius > 0)
             nee = dr.select(sphere, pick * self._sphere_pdf(ref, ds, idx, radius, inv_area, sphere),
                             nee)
-        return dr.select((kind == AREA) | (kind == ENVIRONMENT), nee, pick)
+        return dr.select((kind == AREA) | (kind == ENVIRONMENT), nee,
+                         dr.select(kind == DIRECTIONAL_AREA, 0.0, pick))
 
     def _sphere_pdf(self, ref: mi.Interaction3f, ds: mi.DirectionSample3f, idx: mi.UInt32,
                     radius: mi.Float, inv_area: mi.Float, active: mi.Bool) -> mi.Float:
@@ -278,11 +294,16 @@ class EmitterTable:
 
     def is_delta(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL)
+        return (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL) | (kind == DIRECTIONAL_AREA)
+
+    def has_surface_point(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
+        """Lights whose rays start at a point of a shape, drawn by ``sample_position``."""
+        kind = self.lookup(emitter, active)[0]
+        return (kind == AREA) | (kind == DIRECTIONAL_AREA)
 
     def is_finite(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return (kind == AREA) | (kind == POINT) | (kind == SPOT)
+        return (kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL_AREA)
 
 
 def light_point_interaction(ray: mi.Ray3f, emitter_is_infinite: mi.Bool) -> mi.Interaction3f:

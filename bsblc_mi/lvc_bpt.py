@@ -738,12 +738,13 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             ray.o = dr.select(is_finite, ray.o,
                               table.infinite_ray_origin(ray.d, sampler.next_2d()))
         # The same position sample reproduces an area light's point, with its normal.
-        ps_light, _ = emitter.sample_position(time, position_sample, is_area)
+        on_shape = table.has_surface_point(emitter, True)
+        ps_light, _ = emitter.sample_position(time, position_sample, on_shape)
         # sample_ray offsets an area light's origin by Mitsuba's absolute epsilon: start from
         # the sampled point with a small scene-relative offset instead (rays.py).
-        light_p = dr.select(is_area, ps_light.p, ray.o)
-        ray.o = dr.select(is_area, emission_origin(ps_light.p, ps_light.n, ray.d,
-                                                   self._ray_floor), ray.o)
+        light_p = dr.select(on_shape, ps_light.p, ray.o)
+        ray.o = dr.select(on_shape, emission_origin(ps_light.p, ps_light.n, ray.d,
+                                                    self._ray_floor), ray.o)
         it_light = light_point_interaction(ray, ~is_finite)
         it_light.p = light_p
         cos_light = dr.select(is_area, dr.abs(dr.dot(ps_light.n, ray.d)), 1.0)

@@ -3,14 +3,16 @@ against analytic values (point 1 / (4 pi), spot uniform cone, area cos / (pi A),
 over a disk of the scene's bounding-sphere radius) and against the weights of Mitsuba's own
 ``sample_ray``: ``weight * emission_pdf_w / pick == Le cos`` (area) or ``Le`` (others)."""
 import math
+import subprocess
+import sys
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest
 
-from bsblc_mi.emitters import (AREA, DIRECTIONAL, ENVIRONMENT, POINT, SPOT, EmitterTable,
-                               UnsupportedEmitterError, light_point_interaction)
+from bsblc_mi.emitters import (AREA, DIRECTIONAL, DIRECTIONAL_AREA, ENVIRONMENT, POINT, SPOT,
+                               EmitterTable, UnsupportedEmitterError, light_point_interaction)
 
 from _stats import diffuse_box, open_ground
 
@@ -245,6 +247,72 @@ def test_unsupported_emitter_is_rejected():
     scene = mi.load_dict(open_ground(emitter={"type": "projector"}))
     with pytest.raises(UnsupportedEmitterError, match="not supported"):
         EmitterTable(scene)
+
+
+def directional_area_box(res: int = 32, spp: int = 4) -> dict:
+    """The diffuse box lit by a 0.6 x 0.6 directional area light under its ceiling, which
+    emits straight down (radiance 5)."""
+    d = diffuse_box(res=res, spp=spp, area_light=False)
+    d["collimated"] = {
+        "type": "rectangle", "emitter": {"type": "directionalarea",
+                                         "radiance": {"type": "rgb", "value": [5, 4, 3]}},
+        "to_world": mi.ScalarTransform4f().translate([0, 0.99, 0]).rotate([1, 0, 0], 90)
+        .scale([0.3, 0.3, 1])}
+    return d
+
+
+@pytest.mark.skipif(mi.is_spectral, reason="directionalarea: RGB variants only")
+def test_directional_area_light_densities():
+    """A directional area light: delta (its direction) and finite; its rays start at a point
+    drawn by area (density 1 / A), where Mitsuba's weight times that density gives back the
+    radiance; NEE cannot sample it (direct density 0, as Mitsuba's own pdf 0)."""
+    scene = mi.load_dict(directional_area_box())
+    table = EmitterTable(scene)
+    emitter, _ = _single_emitter(scene)
+    ptr = dr.full(mi.EmitterPtr, emitter, N)
+    active = mi.Bool(True)
+    assert int(dr.ravel(table.lookup(ptr, active)[0])[0]) == DIRECTIONAL_AREA
+    assert np.all(np.asarray(table.is_delta(ptr, active) & table.is_finite(ptr, active)))
+    assert np.all(np.asarray(table.has_surface_point(ptr, active)))
+    sampler = _samples(3)
+    pos = sampler.next_2d()
+    ray, weight = emitter.sample_ray(0.0, 0.5, pos, sampler.next_2d())
+    ps, _ = emitter.sample_position(0.0, pos)
+    np.testing.assert_allclose(np.asarray(ps.p), np.asarray(ray.o), atol=1e-3)
+    np.testing.assert_allclose(np.asarray(ray.d) * np.ones((1, N)), np.asarray(ps.n) * np.ones((1, N)),
+                               atol=1e-6)
+    it = light_point_interaction(ray, mi.Bool(False))
+    pdf = np.asarray(table.emission_pdf_w(ptr, it, ray.d, mi.Float(1.0), active), np.float64)
+    np.testing.assert_allclose(pdf, 1.0 / 0.6 ** 2, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(weight * mi.Float(pdf)),
+                               np.array([[5], [4], [3]]) * np.ones((1, N)), rtol=1e-5)
+    ref = dr.zeros(mi.SurfaceInteraction3f, N)
+    ref.p = mi.Point3f(1.6 * pos.x - 0.8, -1.0 + 1e-3, 1.6 * pos.y - 0.8)
+    ref.n = mi.Normal3f(0, 1, 0)
+    ds, nee_weight = scene.sample_emitter_direction(ref, sampler.next_2d(), False)
+    assert np.all(np.asarray(ds.pdf) == 0) and np.all(np.asarray(nee_weight) == 0)
+    ds.emitter = ptr
+    assert np.all(np.asarray(table.direct_pdf(scene, ref, ds, active)) == 0)
+
+
+def test_directional_area_light_is_rejected_in_spectral_variants():
+    """In spectral variants the table names the problem and the fix (a subprocess: the suite's
+    variant is set globally)."""
+    script = f"""
+import sys; sys.path.insert(0, {repr(str(__import__("pathlib").Path(__file__).parent))})
+import mitsuba as mi
+mi.set_variant("llvm_ad_spectral")
+from bsblc_mi.emitters import EmitterTable, UnsupportedEmitterError
+from test_emitters import directional_area_box
+try:
+    EmitterTable(mi.load_dict(directional_area_box()))
+except UnsupportedEmitterError as error:
+    print("REJECTED", error)
+"""
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert "REJECTED" in proc.stdout, proc.stdout + proc.stderr
+    assert "spectral" in proc.stdout and "llvm_ad_rgb" in proc.stdout
 
 
 def test_scene_without_emitter_is_rejected():

@@ -719,6 +719,19 @@ def test_delta_light_matches_ptracer(kind):
     compare(scene, "ptracer", kind)
 
 
+@pytest.mark.skipif(mi.is_spectral, reason="directionalarea: RGB variants only")
+@pytest.mark.parametrize("technique", ["", "light_tracing"])
+def test_directional_area_light_matches_ptracer(technique):
+    """A directional (collimated) area light under the ceiling of the open box: neither eye
+    paths nor NEE can reach it (Mitsuba's path renders the box black), light tracing and the
+    cache connections carry its light; ptracer is the reference, for the whole image and for
+    light tracing alone."""
+    from test_emitters import directional_area_box
+    scene = mi.load_dict(directional_area_box(res=RES, spp=SPP))
+    compare(scene, "ptracer", f"directional_area_{technique or 'all'}",
+            debug_technique=technique)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["directional", "constant", "envmap", "low sunsky"])
 def test_infinite_light_matches_path(kind, env_file):
