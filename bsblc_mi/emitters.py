@@ -7,8 +7,8 @@ of every technique that can start a path at a light (ALGORITHM.md 2):
   solid angle), including the emitter pick probability;
 - ``direct_pdf``: the next-event density of the light point as seen from a receiver (solid angle
   for area and environment lights, the pick probability alone for delta-position lights);
-- whether the light is delta (point, spot, directional, directional area) and finite (not at
-  infinity).
+- whether the light is delta (point, spot, projector, directional, directional area) and
+  finite (not at infinity).
 
 Mitsuba's own sampling routines are used for every random decision (``sample_ray``,
 ``sample_emitter_direction``); this module only rebuilds the densities those routines imply, per
@@ -27,7 +27,7 @@ import numpy as np
 from .rays import SCENE_BOUNDS, scene_bounds
 
 # Emitter kinds of the table; anything else is rejected with a clear error.
-AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT, DIRECTIONAL_AREA = 0, 1, 2, 3, 4, 5
+AREA, POINT, SPOT, DIRECTIONAL, ENVIRONMENT, DIRECTIONAL_AREA, PROJECTOR = range(7)
 
 _KIND_OF_CLASS = {
     "AreaLight": AREA,
@@ -43,6 +43,9 @@ _KIND_OF_CLASS = {
     # direction. Neither an eye path nor NEE can reach it (Mitsuba's path renders it black):
     # only light subpaths, with light tracing and the cache connections, carry its light.
     "DirectionalArea": DIRECTIONAL_AREA,
+    # A pinhole that projects its irradiance texture: a delta position whose directions are
+    # drawn by the texture (_projector_pdf).
+    "Projector": PROJECTOR,
 }
 
 
@@ -93,14 +96,16 @@ class EmitterTable:
         sphere_radius = [0.0] * size     # 0: the light's shape is not a sphere
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         textured = [0] * size            # 1: an area light with spatially varying radiance
+        position = [[0.0] * size for _ in range(3)]  # a projector's pinhole
+        self.projectors = []             # (registry id, irradiance texture) of each projector
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
             name = e.class_name()
             if name not in _KIND_OF_CLASS:
                 raise UnsupportedEmitterError(
                     f"emitter type '{name}' is not supported by the bidirectional integrators "
-                    f"(supported: area, point, spot, directional, constant, envmap, sunsky, "
-                    f"directionalarea)")
+                    f"(supported: area, point, spot, projector, directional, directionalarea, "
+                    f"constant, envmap, sunsky)")
             kind[i] = _KIND_OF_CLASS[name]
             weight[i] = float(e.sampling_weight()) / total_weight
             if kind[i] == DIRECTIONAL_AREA and mi.is_spectral:
@@ -136,6 +141,11 @@ class EmitterTable:
                     for k in range(3):
                         sphere_center[k][i] = center[k]
                     sphere_radius[i], sphere_outside2[i] = radius, outside2
+            elif kind[i] == PROJECTOR:
+                origin, inv_area[i], texture = self._projector(e)
+                for k in range(3):
+                    position[k][i] = origin[k]
+                self.projectors.append((i, texture))
             elif kind[i] == SPOT:
                 cutoff = float(dr.ravel(mi.traverse(e)["cutoff_angle"])[0])
                 cos_cutoff = math.cos(math.radians(cutoff))
@@ -159,6 +169,7 @@ class EmitterTable:
         self.sphere_outside2 = mi.Float(sphere_outside2)
         self.has_sphere = any(r > 0 for r in sphere_radius)
         self.textured = mi.UInt32(textured)
+        self.position = mi.Point3f(*position)
         self.has_textured = any(textured)
         self.has_area = AREA in kind
         self.environment = scene.environment()
@@ -166,8 +177,8 @@ class EmitterTable:
     def arrays(self) -> tuple:
         """The table's arrays (the implicit inputs of a frozen kernel that reads it)."""
         return (self.kind, self.inv_area, self.cone_pdf, self.pick_pmf, self.sphere_center,
-                self.sphere_radius, self.sphere_outside2, self.textured, self.bsphere_center,
-                self.bsphere_radius)
+                self.sphere_radius, self.sphere_outside2, self.textured, self.position,
+                self.bsphere_center, self.bsphere_radius)
 
     def infinite_ray_origin(self, d: mi.Vector3f, sample: mi.Point2f) -> mi.Point3f:
         """Where an infinite light's ray along ``d`` starts: a uniform point of the disk of the
@@ -190,6 +201,50 @@ class EmitterTable:
         eps = float(mi.math.RayEpsilon)
         adjusted = radius * (1.0 + eps if shape.has_flipped_normals() else 1.0 - eps)
         return center, radius, adjusted ** 2
+
+    @staticmethod
+    def _projector(emitter: mi.Emitter) -> tuple:
+        """A projector's pinhole, the inverse area of its image on the plane at unit distance,
+        and its irradiance texture (whose ``pdf_position`` is the density of its uv samples).
+
+        The area comes from Mitsuba's own mapping of directions to the image (the uv its
+        ``sample_direction`` gives for points one unit along the axis and slightly off it):
+        the projector does not expose its field of view."""
+        params = mi.traverse(emitter)
+        texture = params.properties["irradiance.data" if "irradiance.data" in params.properties
+                                    else next(k for k in params.keys()
+                                              if k.startswith("irradiance."))][2]
+        m = dr.ravel(params["to_world"].matrix)  # column-major 4x4
+        m = [float(m[k]) for k in range(16)]
+        origin = (m[12], m[13], m[14])
+        step = 1e-2
+        local = [(0.0, 0.0), (step, 0.0), (0.0, step)]  # (x, y) on the plane z = 1
+        it = dr.zeros(mi.Interaction3f, 3)
+        it.p = mi.Point3f(*[mi.Float([origin[r] + m[r] * x + m[4 + r] * y + m[8 + r]
+                                      for x, y in local]) for r in range(3)])
+        ds, _ = emitter.sample_direction(it, mi.Point2f(0.5))
+        uv = np.asarray(ds.uv, dtype=np.float64)
+        width, height = step / abs(uv[0, 1] - uv[0, 0]), step / abs(uv[1, 2] - uv[1, 0])
+        return origin, 1.0 / (width * height), texture
+
+    def _projector_pdf(self, emitter: mi.EmitterPtr, d_out: mi.Vector3f, inv_image_area: mi.Float,
+                       active: mi.Bool) -> mi.Float:
+        """Solid-angle density of a projector's direction ``d_out`` (pick excluded): the uv
+        density of its texture times ``du dv / dw = 1 / (A cos^3 theta)``, for the image area
+        ``A`` on the plane at unit distance and the angle ``theta`` to the axis (the uv of the
+        direction, and the axis, from Mitsuba's ``sample_direction``)."""
+        idx = self._index(emitter)
+        it = dr.zeros(mi.Interaction3f, dr.width(d_out))
+        it.p = dr.gather(mi.Point3f, self.position, idx, active) + d_out
+        ds, _ = emitter.sample_direction(it, mi.Point2f(0.5), active)
+        cos_theta = dr.dot(ds.n, d_out)
+        inside = active & (cos_theta > 0) & dr.all((ds.uv >= 0) & (ds.uv <= 1))
+        pdf_uv = mi.Float(0.0)
+        for i, texture in self.projectors:  # (a scene holds few projectors)
+            mine = inside & (idx == i)
+            pdf_uv = dr.select(mine, texture.pdf_position(ds.uv, mine), pdf_uv)
+        return dr.select(inside, pdf_uv * inv_image_area / (cos_theta * dr.square(cos_theta)),
+                         0.0)
 
     @staticmethod
     def _index(emitter: mi.EmitterPtr) -> mi.UInt32:
@@ -230,6 +285,10 @@ class EmitterTable:
         pdf = dr.select(kind == SPOT, cone_pdf, pdf)
         pdf = dr.select(kind == DIRECTIONAL, inv_area, pdf)
         pdf = dr.select(kind == DIRECTIONAL_AREA, inv_area, pdf)  # the point; a delta direction
+        if self.projectors:
+            pdf = dr.select(kind == PROJECTOR,
+                            self._projector_pdf(emitter, d_out, inv_area, active & (kind == PROJECTOR)),
+                            pdf)
         if self.environment is not None:
             pdf = dr.select(kind == ENVIRONMENT,
                             inv_area * self.env_direction_pdf(it_on_light, -d_out, active), pdf)
@@ -294,7 +353,8 @@ class EmitterTable:
 
     def is_delta(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL) | (kind == DIRECTIONAL_AREA)
+        return ((kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
+                | (kind == DIRECTIONAL_AREA))
 
     def has_surface_point(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         """Lights whose rays start at a point of a shape, drawn by ``sample_position``."""
@@ -303,7 +363,8 @@ class EmitterTable:
 
     def is_finite(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return (kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL_AREA)
+        return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
+                | (kind == DIRECTIONAL_AREA))
 
 
 def light_point_interaction(ray: mi.Ray3f, emitter_is_infinite: mi.Bool) -> mi.Interaction3f:

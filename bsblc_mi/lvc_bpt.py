@@ -810,7 +810,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
     def _emitted(table, emitter, kind, ray, ps_light, wavelengths, time) -> mi.Spectrum:
         """Emitted radiance (area, environment), intensity (point, spot) or irradiance
         (directional) along ``ray`` at ``wavelengths``."""
-        from .emitters import DIRECTIONAL, ENVIRONMENT, POINT, SPOT
+        from .emitters import DIRECTIONAL, ENVIRONMENT, POINT, PROJECTOR, SPOT
         n = dr.width(ray.o)
         is_area = kind == AREA
         si = mi.SurfaceInteraction3f(ps_light, wavelengths)
@@ -818,12 +818,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         si.time = time
         value = emitter.eval(si, is_area | (kind == ENVIRONMENT))
         # Delta lights: Mitsuba's NEE weight from a point one unit along the ray is I / 1^2
-        # (point, spot) or the irradiance (directional); its pdf is 1 (delta).
+        # (point, spot, projector) or the irradiance (directional); its pdf is 1 (delta).
         it = dr.zeros(mi.Interaction3f, n)
         it.p = ray.o + ray.d
         it.time = time
         it.wavelengths = wavelengths
-        delta = (kind == POINT) | (kind == SPOT) | (kind == DIRECTIONAL)
+        delta = (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
         _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
         return dr.select(delta, w_delta, value)
 

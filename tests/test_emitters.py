@@ -11,14 +11,22 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from bsblc_mi.emitters import (AREA, DIRECTIONAL, DIRECTIONAL_AREA, ENVIRONMENT, POINT, SPOT,
-                               EmitterTable, UnsupportedEmitterError, light_point_interaction)
+from bsblc_mi.emitters import (AREA, DIRECTIONAL, DIRECTIONAL_AREA, ENVIRONMENT, POINT,
+                               PROJECTOR, SPOT, EmitterTable, UnsupportedEmitterError,
+                               light_point_interaction)
 
 from _stats import diffuse_box, open_ground
 
 N = 4096
 SPOT_CUTOFF, SPOT_BEAM = 30.0, 20.0
 LIGHT_HALF = 0.25
+#: A projector of a strongly non-uniform 8 x 6 image down onto the box's floor.
+_PROJECTED = (np.random.default_rng(4).random((6, 8, 3)) ** 3 + 0.01).astype(np.float32)
+PROJECTOR_LIGHT = {
+    "type": "projector", "fov": 50, "scale": 3.0,
+    "irradiance": {"type": "bitmap", "bitmap": mi.Bitmap(_PROJECTED)},
+    "to_world": mi.ScalarTransform4f().look_at(origin=[0.2, 0.7, 0.3], target=[0, -1, -0.2],
+                                               up=[0, 0, 1])}
 
 
 def _samples(seed: int):
@@ -49,10 +57,14 @@ SCENES = {
         "type": "constant", "radiance": {"type": "rgb", "value": [0.5, 1, 2]}}),
     "envmap": lambda env: open_ground(emitter={"type": "envmap", "filename": env}),
     "sunsky": lambda env: open_ground(emitter={"type": "sunsky", "hour": 15.0}),
+    "projector": lambda env: diffuse_box(area_light=False, occluder=False, emitter=PROJECTOR_LIGHT),
 }
 
 KINDS = {"area": AREA, "point": POINT, "spot": SPOT, "directional": DIRECTIONAL,
-         "constant": ENVIRONMENT, "envmap": ENVIRONMENT, "sunsky": ENVIRONMENT}
+         "constant": ENVIRONMENT, "envmap": ENVIRONMENT, "sunsky": ENVIRONMENT,
+         "projector": PROJECTOR}
+DELTA = ("point", "spot", "directional", "projector")
+FINITE = ("area", "point", "spot", "projector")
 
 
 @pytest.fixture(scope="module", params=list(SCENES))
@@ -91,8 +103,8 @@ def test_kind_flags(case):
     active = mi.Bool(True)
     kind = table.lookup(ptr, active)[0]
     assert int(dr.ravel(kind)[0]) == KINDS[name]
-    assert bool(table.is_delta(ptr, active)[0]) == (name in ("point", "spot", "directional"))
-    assert bool(table.is_finite(ptr, active)[0]) == (name in ("area", "point", "spot"))
+    assert bool(table.is_delta(ptr, active)[0]) == (name in DELTA)
+    assert bool(table.is_finite(ptr, active)[0]) == (name in FINITE)
     assert float(dr.ravel(table.lookup(ptr, active)[3])[0]) == pytest.approx(1.0)
 
 
@@ -106,7 +118,7 @@ def test_emission_pdf_matches_analytic_and_sample_ray_weight(case):
     pos, direction = sampler.next_2d(), sampler.next_2d()
     ray, weight = emitter.sample_ray(0.0, 0.5, pos, direction)
     active = dr.all(weight > 0)
-    finite = name in ("area", "point", "spot")
+    finite = name in FINITE
     it = light_point_interaction(ray, mi.Bool(not finite))
     if name == "area":
         ps, _ = emitter.sample_position(0.0, pos)
@@ -161,6 +173,14 @@ def test_emission_pdf_matches_analytic_and_sample_ray_weight(case):
     elif name == "directional":
         np.testing.assert_allclose(recon[:, ok], np.array([[1], [2], [3]]) * np.ones((1, ok.sum())),
                                    rtol=2e-3)
+    elif name == "projector":
+        # The intensity along the ray, by another of Mitsuba's routines: the NEE weight from a
+        # point one unit along it (I / 1^2).
+        it = dr.zeros(mi.Interaction3f, N)
+        it.p = ray.o + ray.d
+        _, intensity = emitter.sample_direction(it, mi.Point2f(0.5))
+        np.testing.assert_allclose(recon[:, ok], np.asarray(intensity, np.float64)[:, ok],
+                                   rtol=2e-3)
 
 
 def test_direct_pdf_matches_nee(case):
@@ -172,16 +192,15 @@ def test_direct_pdf_matches_nee(case):
     sampler = _samples(5)
     u = sampler.next_2d()
     # receivers on the floor (y = -1 in the box, 0 on the ground)
-    floor_y = -1.0 if name in ("area", "point", "spot") else 0.0
+    floor_y = -1.0 if name in FINITE else 0.0
     ref.p = mi.Point3f(1.6 * u.x - 0.8, floor_y + 1e-3, 1.6 * u.y - 0.8)
     ref.n = mi.Normal3f(0, 1, 0)
     ref.sh_frame = mi.Frame3f(ref.n)
     ref.wi = mi.Vector3f(0, 0, 1)
     ds, _ = scene.sample_emitter_direction(ref, sampler.next_2d(), False)
-    ok = np.asarray(ds.pdf > 0, dtype=bool) if name not in ("point", "spot", "directional") \
-        else np.ones(N, dtype=bool)
+    ok = np.asarray(ds.pdf > 0, dtype=bool) if name not in DELTA else np.ones(N, dtype=bool)
     pdf = np.asarray(table.direct_pdf(scene, ref, ds, mi.Bool(True)), dtype=np.float64)
-    if name in ("point", "spot", "directional"):
+    if name in DELTA:
         np.testing.assert_allclose(pdf, 1.0)
         assert bool(dr.all(ds.delta))
         return
@@ -243,8 +262,35 @@ def test_pick_probability_with_two_emitters():
                   for e in scene.emitters()) == pytest.approx([0.25, 0.75])
 
 
+@pytest.mark.parametrize("fov", [30.0, 70.0])
+def test_projector_of_a_uniform_image_has_the_analytic_density(fov):
+    """A projector of a constant irradiance draws its image uniformly: the density of a
+    direction at the angle theta to its axis is ``1 / (A cos^3 theta)`` with the image area
+    ``A = (2 tan(fov / 2))^2`` on the plane at unit distance (a square image), and 0 outside
+    the image."""
+    scene = mi.load_dict(diffuse_box(area_light=False, occluder=False, emitter={
+        "type": "projector", "fov": fov, "irradiance": 2.0,
+        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0.5, 0], target=[0, -1, 0],
+                                                   up=[0, 0, 1])}))
+    table = EmitterTable(scene)
+    emitter, _ = _single_emitter(scene)
+    ptr = dr.full(mi.EmitterPtr, emitter, N)
+    d = mi.warp.square_to_uniform_hemisphere(_samples(7).next_2d())
+    d = mi.Vector3f(d.x, -d.z, d.y)  # the hemisphere around the axis (0, -1, 0)
+    it = light_point_interaction(mi.Ray3f(mi.Point3f(0, 0.5, 0), d), mi.Bool(False))
+    pdf = np.asarray(table.emission_pdf_w(ptr, it, d, mi.Float(1.0), mi.Bool(True)), np.float64)
+    dn = np.asarray(d, np.float64)
+    cos = -dn[1]
+    half = math.tan(math.radians(fov) / 2)
+    inside = (np.abs(dn[0] / cos) < half * 0.999) & (np.abs(dn[2] / cos) < half * 0.999)
+    outside = (np.abs(dn[0] / cos) > half * 1.001) | (np.abs(dn[2] / cos) > half * 1.001)
+    assert inside.sum() > N // 40 and outside.sum() > N // 40
+    np.testing.assert_allclose(pdf[inside], 1.0 / ((2 * half) ** 2 * cos[inside] ** 3), rtol=1e-4)
+    assert np.all(pdf[outside] == 0)
+
+
 def test_unsupported_emitter_is_rejected():
-    scene = mi.load_dict(open_ground(emitter={"type": "projector"}))
+    scene = mi.load_dict(open_ground(emitter={"type": "timed_sunsky"}))
     with pytest.raises(UnsupportedEmitterError, match="not supported"):
         EmitterTable(scene)
 
