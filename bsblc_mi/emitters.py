@@ -98,6 +98,7 @@ class EmitterTable:
         textured = [0] * size            # 1: an area light with spatially varying radiance
         position = [[0.0] * size for _ in range(3)]  # a projector's pinhole
         self.projectors = []             # (registry id, irradiance texture) of each projector
+        self.directional_areas = []      # (registry id, radiance texture)
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
             name = e.class_name()
@@ -108,11 +109,10 @@ class EmitterTable:
                     f"constant, envmap, sunsky)")
             kind[i] = _KIND_OF_CLASS[name]
             weight[i] = float(e.sampling_weight()) / total_weight
-            if kind[i] == DIRECTIONAL_AREA and mi.is_spectral:
-                raise UnsupportedEmitterError(
-                    "a 'directionalarea' emitter is not supported in spectral variants: Mitsuba "
-                    "3.9 gives its radiance only at wavelengths it samples itself, and a pass "
-                    "shares one set of wavelengths; use an RGB variant (llvm_ad_rgb)")
+            if kind[i] == DIRECTIONAL_AREA:
+                # Its eval is 0 (a delta direction): the radiance at a pass's wavelengths comes
+                # from its texture (directional_area_radiance).
+                self.directional_areas.append((i, _texture(e, "radiance")))
             if kind[i] in (AREA, DIRECTIONAL_AREA):
                 shape = e.get_shape()
                 try:
@@ -211,9 +211,7 @@ class EmitterTable:
         ``sample_direction`` gives for points one unit along the axis and slightly off it):
         the projector does not expose its field of view."""
         params = mi.traverse(emitter)
-        texture = params.properties["irradiance.data" if "irradiance.data" in params.properties
-                                    else next(k for k in params.keys()
-                                              if k.startswith("irradiance."))][2]
+        texture = _texture(emitter, "irradiance")
         m = dr.ravel(params["to_world"].matrix)  # column-major 4x4
         m = [float(m[k]) for k in range(16)]
         origin = (m[12], m[13], m[14])
@@ -226,6 +224,16 @@ class EmitterTable:
         uv = np.asarray(ds.uv, dtype=np.float64)
         width, height = step / abs(uv[0, 1] - uv[0, 0]), step / abs(uv[1, 2] - uv[1, 0])
         return origin, 1.0 / (width * height), texture
+
+    def directional_area_radiance(self, emitter: mi.EmitterPtr, si: mi.SurfaceInteraction3f,
+                                  active: mi.Bool) -> mi.Spectrum:
+        """The radiance of a directional area light at ``si`` (its point, wavelengths)."""
+        idx = self._index(emitter)
+        value = dr.zeros(mi.Spectrum, dr.width(idx))
+        for i, texture in self.directional_areas:
+            mine = active & (idx == i)
+            value = dr.select(mine, texture.eval(si, mine), value)
+        return value
 
     def _projector_pdf(self, emitter: mi.EmitterPtr, d_out: mi.Vector3f, inv_image_area: mi.Float,
                        active: mi.Bool) -> mi.Float:
@@ -365,6 +373,14 @@ class EmitterTable:
         kind = self.lookup(emitter, active)[0]
         return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
                 | (kind == DIRECTIONAL_AREA))
+
+
+def _texture(emitter: mi.Emitter, name: str) -> mi.Texture:
+    """The texture ``name`` of ``emitter`` (Mitsuba exposes it only as the owner of its
+    parameters, ``<name>.data``, ``<name>.value``, ...)."""
+    params = mi.traverse(emitter)
+    key = next(k for k in params.keys() if k.startswith(name + "."))
+    return params.properties[key][2]
 
 
 def light_point_interaction(ray: mi.Ray3f, emitter_is_infinite: mi.Bool) -> mi.Interaction3f:

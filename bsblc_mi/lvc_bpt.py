@@ -808,9 +808,9 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
 
     @staticmethod
     def _emitted(table, emitter, kind, ray, ps_light, wavelengths, time) -> mi.Spectrum:
-        """Emitted radiance (area, environment), intensity (point, spot) or irradiance
-        (directional) along ``ray`` at ``wavelengths``."""
-        from .emitters import DIRECTIONAL, ENVIRONMENT, POINT, PROJECTOR, SPOT
+        """Emitted radiance (area, directional area, environment), intensity (point, spot,
+        projector) or irradiance (directional) along ``ray`` at ``wavelengths``."""
+        from .emitters import DIRECTIONAL, DIRECTIONAL_AREA, ENVIRONMENT, POINT, PROJECTOR, SPOT
         n = dr.width(ray.o)
         is_area = kind == AREA
         si = mi.SurfaceInteraction3f(ps_light, wavelengths)
@@ -825,7 +825,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         it.wavelengths = wavelengths
         delta = (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
         _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
-        return dr.select(delta, w_delta, value)
+        value = dr.select(delta, w_delta, value)
+        if dr.hint(bool(table.directional_areas), mode="scalar"):
+            collimated = kind == DIRECTIONAL_AREA
+            value = dr.select(collimated,
+                              table.directional_area_radiance(emitter, si, collimated), value)
+        return value
 
     def scatter(self, sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint: bool,
                 rr_scale=1.0):

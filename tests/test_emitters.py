@@ -3,8 +3,6 @@ against analytic values (point 1 / (4 pi), spot uniform cone, area cos / (pi A),
 over a disk of the scene's bounding-sphere radius) and against the weights of Mitsuba's own
 ``sample_ray``: ``weight * emission_pdf_w / pick == Le cos`` (area) or ``Le`` (others)."""
 import math
-import subprocess
-import sys
 
 import drjit as dr
 import mitsuba as mi
@@ -307,11 +305,11 @@ def directional_area_box(res: int = 32, spp: int = 4) -> dict:
     return d
 
 
-@pytest.mark.skipif(mi.is_spectral, reason="directionalarea: RGB variants only")
 def test_directional_area_light_densities():
     """A directional area light: delta (its direction) and finite; its rays start at a point
     drawn by area (density 1 / A), where Mitsuba's weight times that density gives back the
-    radiance; NEE cannot sample it (direct density 0, as Mitsuba's own pdf 0)."""
+    radiance, which the table also evaluates from the light's texture; NEE cannot sample it
+    (direct density 0, as Mitsuba's own pdf 0)."""
     scene = mi.load_dict(directional_area_box())
     table = EmitterTable(scene)
     emitter, _ = _single_emitter(scene)
@@ -330,8 +328,15 @@ def test_directional_area_light_densities():
     it = light_point_interaction(ray, mi.Bool(False))
     pdf = np.asarray(table.emission_pdf_w(ptr, it, ray.d, mi.Float(1.0), active), np.float64)
     np.testing.assert_allclose(pdf, 1.0 / 0.6 ** 2, rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(weight * mi.Float(pdf)),
-                               np.array([[5], [4], [3]]) * np.ones((1, N)), rtol=1e-5)
+    si = mi.SurfaceInteraction3f(ps, ray.wavelengths)
+    radiance = table.directional_area_radiance(ptr, si, active)  # at sample_ray's wavelengths
+    if mi.is_spectral:  # (sample_ray's weight holds 1 / pdf(lambda))
+        assert np.all(np.asarray(radiance) > 0)
+    else:
+        np.testing.assert_allclose(np.asarray(weight * mi.Float(pdf)),
+                                   np.array([[5], [4], [3]]) * np.ones((1, N)), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(radiance), np.asarray(weight * mi.Float(pdf)),
+                                   rtol=1e-5)
     ref = dr.zeros(mi.SurfaceInteraction3f, N)
     ref.p = mi.Point3f(1.6 * pos.x - 0.8, -1.0 + 1e-3, 1.6 * pos.y - 0.8)
     ref.n = mi.Normal3f(0, 1, 0)
@@ -339,26 +344,6 @@ def test_directional_area_light_densities():
     assert np.all(np.asarray(ds.pdf) == 0) and np.all(np.asarray(nee_weight) == 0)
     ds.emitter = ptr
     assert np.all(np.asarray(table.direct_pdf(scene, ref, ds, active)) == 0)
-
-
-def test_directional_area_light_is_rejected_in_spectral_variants():
-    """In spectral variants the table names the problem and the fix (a subprocess: the suite's
-    variant is set globally)."""
-    script = f"""
-import sys; sys.path.insert(0, {repr(str(__import__("pathlib").Path(__file__).parent))})
-import mitsuba as mi
-mi.set_variant("llvm_ad_spectral")
-from bsblc_mi.emitters import EmitterTable, UnsupportedEmitterError
-from test_emitters import directional_area_box
-try:
-    EmitterTable(mi.load_dict(directional_area_box()))
-except UnsupportedEmitterError as error:
-    print("REJECTED", error)
-"""
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          timeout=300)
-    assert "REJECTED" in proc.stdout, proc.stdout + proc.stderr
-    assert "spectral" in proc.stdout and "llvm_ad_rgb" in proc.stdout
 
 
 def test_scene_without_emitter_is_rejected():

@@ -720,7 +720,6 @@ def test_delta_light_matches_ptracer(kind):
     compare(scene, "ptracer", kind)
 
 
-@pytest.mark.skipif(mi.is_spectral, reason="directionalarea: RGB variants only")
 @pytest.mark.parametrize("technique", ["", "light_tracing"])
 def test_directional_area_light_matches_ptracer(technique):
     """A directional (collimated) area light under the ceiling of the open box: neither eye
@@ -1242,19 +1241,29 @@ mi.set_variant("llvm_ad_spectral")
 import bsblc_mi
 sys.path.insert(0, sys.argv[1])
 from _stats import compare_regions, diffuse_box, load_integrator, render_replicas
-scene = mi.load_dict(diffuse_box(res=16, spp=16, light_size=0.5))
-test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=4, hide_emitters=True), 8, 48)
-ref = render_replicas(scene, load_integrator("path", max_depth=4, hide_emitters=True), 8, 64,
-                      seed=10000)
+if sys.argv[2] == "directional_area":  # reached by light subpaths only: ptracer
+    from test_emitters import directional_area_box
+    scene, reference = mi.load_dict(directional_area_box(res=16, spp=16)), "ptracer"
+    replicas, spp, ref_spp = 16, 64, 256  # (a darker, noisier image)
+else:
+    scene, reference = mi.load_dict(diffuse_box(res=16, spp=16, light_size=0.5)), "path"
+    replicas, spp, ref_spp = 8, 48, 64
+test = render_replicas(scene, load_integrator("lvc_bpt", max_depth=4, hide_emitters=True),
+                       replicas, spp)
+ref = render_replicas(scene, load_integrator(reference, max_depth=4, hide_emitters=True),
+                      replicas, ref_spp, seed=10000)
 cmp = compare_regions(test, ref, (2, 2))
 print(json.dumps({"passed": cmp.passed, "report": cmp.report(),
                   "detectable": cmp.min_detectable_rel}))
 """
 
 
-def test_spectral_variant_matches_path():
-    """llvm_ad_spectral, in a subprocess (the suite's variant is set globally)."""
-    out = subprocess.run([sys.executable, "-c", SPECTRAL_SCRIPT, HERE], capture_output=True,
+@pytest.mark.parametrize("case", ["area light", "directional_area"])
+def test_spectral_variant_matches_path(case):
+    """llvm_ad_spectral, in a subprocess (the suite's variant is set globally): the box with its
+    area light against path; with a directional area light, whose radiance the light pass
+    evaluates at the pass's wavelengths from its texture, against ptracer."""
+    out = subprocess.run([sys.executable, "-c", SPECTRAL_SCRIPT, HERE, case], capture_output=True,
                          text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
