@@ -215,6 +215,23 @@ class EmitterTable:
         m = dr.ravel(params["to_world"].matrix)  # column-major 4x4
         m = [float(m[k]) for k in range(16)]
         origin = (m[12], m[13], m[14])
+        scales = [math.sqrt(sum(m[4 * c + r] ** 2 for r in range(3))) for c in range(3)]
+        if max(abs(x - 1.0) for x in scales) > 1e-4:
+            # Mitsuba 3.9's projector disagrees with itself there: its sample_direction grows
+            # with the scale, its sample_ray does not (path renders 2x what ptracer does at 2).
+            raise UnsupportedEmitterError(
+                f"a 'projector' whose to_world scales (axis lengths {scales[0]:.4g}, "
+                f"{scales[1]:.4g}, {scales[2]:.4g}) is not supported: Mitsuba's own path and "
+                "ptracer render it differently; remove the scale (set the image with 'fov')")
+        try:  # a procedural image: Mitsuba's projector cannot sample it (its ptracer fails too)
+            si = dr.zeros(mi.SurfaceInteraction3f, 1)
+            texture.sample_spectrum(si, dr.zeros(type(si.wavelengths), 1))
+            texture.sample_position(mi.Point2f(0.5))
+        except RuntimeError as error:
+            raise UnsupportedEmitterError(
+                f"a 'projector' with a '{texture.class_name()}' image is not supported: Mitsuba "
+                f"cannot sample its directions ({str(error).splitlines()[0]}); use a 'bitmap' "
+                "image or a constant irradiance") from None
         step = 1e-2
         local = [(0.0, 0.0), (step, 0.0), (0.0, step)]  # (x, y) on the plane z = 1
         it = dr.zeros(mi.Interaction3f, 3)
@@ -245,7 +262,7 @@ class EmitterTable:
         it = dr.zeros(mi.Interaction3f, dr.width(d_out))
         it.p = dr.gather(mi.Point3f, self.position, idx, active) + d_out
         ds, _ = emitter.sample_direction(it, mi.Point2f(0.5), active)
-        cos_theta = dr.dot(ds.n, d_out)
+        cos_theta = dr.dot(dr.normalize(ds.n), d_out)  # (the axis as to_world maps it)
         inside = active & (cos_theta > 0) & dr.all((ds.uv >= 0) & (ds.uv <= 1))
         pdf_uv = mi.Float(0.0)
         for i, texture in self.projectors:  # (a scene holds few projectors)

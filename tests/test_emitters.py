@@ -287,6 +287,19 @@ def test_projector_of_a_uniform_image_has_the_analytic_density(fov):
     assert np.all(pdf[outside] == 0)
 
 
+@pytest.mark.parametrize("change, message", [
+    ({"to_world": PROJECTOR_LIGHT["to_world"] @ mi.ScalarTransform4f().scale(2)}, "scales"),
+    ({"irradiance": {"type": "checkerboard"}}, "Checkerboard")])
+def test_projector_that_mitsuba_cannot_render_consistently_is_rejected(change, message):
+    """A scaled projector (Mitsuba's path renders 2x what its ptracer does at scale 2: its
+    sample_direction grows with the scale, its sample_ray does not) and a procedural image
+    (Mitsuba's projector cannot sample it) raise with the reason and the fix."""
+    scene = mi.load_dict(diffuse_box(area_light=False, occluder=False,
+                                     emitter=dict(PROJECTOR_LIGHT, **change)))
+    with pytest.raises(UnsupportedEmitterError, match=f"projector.*{message}.*(remove|use)"):
+        EmitterTable(scene)
+
+
 def test_unsupported_emitter_is_rejected():
     scene = mi.load_dict(open_ground(emitter={"type": "timed_sunsky"}))
     with pytest.raises(UnsupportedEmitterError, match="not supported"):
