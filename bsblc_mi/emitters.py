@@ -194,8 +194,7 @@ class EmitterTable:
         samples a direction in its cone (``sample_direction``: ``r (1 + RayEpsilon)`` with
         flipped normals, ``r (1 - RayEpsilon)`` without), from the shape's ``to_world`` as the
         sphere derives them."""
-        m = dr.ravel(mi.traverse(shape)["to_world"].matrix)  # column-major 4x4
-        m = [float(m[k]) for k in range(16)]
+        m = _to_world(shape)
         center = (m[12], m[13], m[14])
         radius = math.sqrt(m[0] ** 2 + m[1] ** 2 + m[2] ** 2)
         eps = float(mi.math.RayEpsilon)
@@ -210,10 +209,8 @@ class EmitterTable:
         The area comes from Mitsuba's own mapping of directions to the image (the uv its
         ``sample_direction`` gives for points one unit along the axis and slightly off it):
         the projector does not expose its field of view."""
-        params = mi.traverse(emitter)
         texture = _texture(emitter, "irradiance")
-        m = dr.ravel(params["to_world"].matrix)  # column-major 4x4
-        m = [float(m[k]) for k in range(16)]
+        m = _to_world(emitter)
         origin = (m[12], m[13], m[14])
         scales = [math.sqrt(sum(m[4 * c + r] ** 2 for r in range(3))) for c in range(3)]
         if max(abs(x - 1.0) for x in scales) > 1e-4:
@@ -390,6 +387,12 @@ class EmitterTable:
         kind = self.lookup(emitter, active)[0]
         return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
                 | (kind == DIRECTIONAL_AREA))
+
+
+def _to_world(obj) -> list:
+    """The 16 entries of ``obj``'s ``to_world`` matrix, column-major, as Python floats."""
+    m = dr.ravel(mi.traverse(obj)["to_world"].matrix)
+    return [float(m[k]) for k in range(16)]
 
 
 def _texture(emitter: mi.Emitter, name: str) -> mi.Texture:
