@@ -18,12 +18,27 @@ from bsblc_mi.search import group_starts, lower_bound
 SCENES = os.path.join(os.path.dirname(__file__), os.pardir, "examples", "scenes")
 
 
+def thin_lens_scene_file(tmp_path) -> str:
+    """glossy_caustic.xml seen through a thin lens (thin_lens.ThinLens in the kernels)."""
+    with open(os.path.join(SCENES, "glossy_caustic.xml")) as f:
+        xml = f.read().replace('<sensor type="perspective">', '<sensor type="thinlens">'
+                               '<float name="aperture_radius" value="0.05"/>'
+                               '<float name="focus_distance" value="4"/>')
+    path = tmp_path / "glossy_caustic_thin_lens.xml"
+    path.write_text(xml)
+    return str(path)
+
+
 @pytest.mark.parametrize("params", [{"type": "lvc_bpt"}, {"type": "bslc_bpt", "bslc_c": 0.05},
                                     {"type": "bslc_bpt", "bslc_c": 0.05, "st_images": True,
-                                     "strategy_images": True}],
-                         ids=["lvc_bpt", "bslc_bpt", "bslc_bpt st_images"])
-def test_passes_compile_no_new_kernels(params):
-    scene = mi.load_file(os.path.join(SCENES, "glossy_caustic.xml"), res=24, alpha=0.01,
+                                     "strategy_images": True},
+                                    {"type": "lvc_bpt", "thin lens": True}],
+                         ids=["lvc_bpt", "bslc_bpt", "bslc_bpt st_images", "lvc_bpt thin lens"])
+def test_passes_compile_no_new_kernels(params, tmp_path):
+    params = dict(params)
+    thin_lens = params.pop("thin lens", False)
+    scene = mi.load_file(thin_lens_scene_file(tmp_path) if thin_lens
+                         else os.path.join(SCENES, "glossy_caustic.xml"), res=24, alpha=0.01,
                          max_depth=6)
     integ = mi.load_dict(dict(params, max_depth=6))
     sizes, compiled = set(), []
