@@ -20,11 +20,17 @@ SPOT_CUTOFF, SPOT_BEAM = 30.0, 20.0
 LIGHT_HALF = 0.25
 #: A projector of a strongly non-uniform 8 x 6 image down onto the box's floor.
 _PROJECTED = (np.random.default_rng(4).random((6, 8, 3)) ** 3 + 0.01).astype(np.float32)
-PROJECTOR_LIGHT = {
-    "type": "projector", "fov": 50, "scale": 3.0,
-    "irradiance": {"type": "bitmap", "bitmap": mi.Bitmap(_PROJECTED)},
-    "to_world": mi.ScalarTransform4f().look_at(origin=[0.2, 0.7, 0.3], target=[0, -1, -0.2],
-                                               up=[0, 0, 1])}
+_PROJECTOR_TO_WORLD = mi.ScalarTransform4f().look_at(origin=[0.2, 0.7, 0.3],
+                                                     target=[0, -1, -0.2], up=[0, 0, 1])
+
+
+def projector_light(**change) -> dict:
+    """The projector's dict, with a bitmap of its own: Mitsuba's spectral variants convert a
+    ``mi.Bitmap`` given to a texture in place (to spectral coefficients), so a shared one made
+    every later scene project another image (seen as same-seed renders that differed)."""
+    return dict({"type": "projector", "fov": 50, "scale": 3.0, "to_world": _PROJECTOR_TO_WORLD,
+                 "irradiance": {"type": "bitmap", "bitmap": mi.Bitmap(_PROJECTED.copy())}},
+                **change)
 
 
 def _samples(seed: int):
@@ -55,7 +61,8 @@ SCENES = {
         "type": "constant", "radiance": {"type": "rgb", "value": [0.5, 1, 2]}}),
     "envmap": lambda env: open_ground(emitter={"type": "envmap", "filename": env}),
     "sunsky": lambda env: open_ground(emitter={"type": "sunsky", "hour": 15.0}),
-    "projector": lambda env: diffuse_box(area_light=False, occluder=False, emitter=PROJECTOR_LIGHT),
+    "projector": lambda env: diffuse_box(area_light=False, occluder=False,
+                                         emitter=projector_light()),
 }
 
 KINDS = {"area": AREA, "point": POINT, "spot": SPOT, "directional": DIRECTIONAL,
@@ -288,14 +295,14 @@ def test_projector_of_a_uniform_image_has_the_analytic_density(fov):
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"to_world": PROJECTOR_LIGHT["to_world"] @ mi.ScalarTransform4f().scale(2)}, "scales"),
+    ({"to_world": _PROJECTOR_TO_WORLD @ mi.ScalarTransform4f().scale(2)}, "scales"),
     ({"irradiance": {"type": "checkerboard"}}, "Checkerboard")])
 def test_projector_that_mitsuba_cannot_render_consistently_is_rejected(change, message):
     """A scaled projector (Mitsuba's path renders 2x what its ptracer does at scale 2: its
     sample_direction grows with the scale, its sample_ray does not) and a procedural image
     (Mitsuba's projector cannot sample it) raise with the reason and the fix."""
     scene = mi.load_dict(diffuse_box(area_light=False, occluder=False,
-                                     emitter=dict(PROJECTOR_LIGHT, **change)))
+                                     emitter=projector_light(**change)))
     with pytest.raises(UnsupportedEmitterError, match=f"projector.*{message}.*(remove|use)"):
         EmitterTable(scene)
 

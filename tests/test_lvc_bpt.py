@@ -704,7 +704,7 @@ DELTA_EMITTERS = {
                                                         target=[0.2, -1, -0.3], up=[0, 0, 1]),
              "intensity": {"type": "rgb", "value": [6.0, 6.0, 5.0]}},
 }
-DELTA_EMITTERS["projector"] = __import__("test_emitters").PROJECTOR_LIGHT  # a textured image
+DELTA_EMITTERS["projector"] = None  # a textured image: test_emitters.projector_light()
 # A to_world that scales: Mitsuba's spot then samples rays with directions of that length (+8%
 # before lvc_bpt normalized them); path and ptracer render the unscaled light.
 DELTA_EMITTERS["scaled spot"] = dict(
@@ -715,8 +715,10 @@ DELTA_EMITTERS["scaled spot"] = dict(
 def test_delta_light_matches_ptracer(kind):
     """Point, spot and projector lights in a closed box: only light tracing and connections
     can find paths that start at a delta light, and ptracer is the independent reference."""
+    from test_emitters import projector_light
+    emitter = projector_light() if kind == "projector" else DELTA_EMITTERS[kind]
     scene = mi.load_dict(diffuse_box(res=RES, spp=SPP, area_light=False, closed=True,
-                                     emitter=DELTA_EMITTERS[kind]))
+                                     emitter=emitter))
     compare(scene, "ptracer", kind)
 
 
