@@ -47,9 +47,9 @@ from .lobe import EyeLobe
 from .rays import (camera_sees, emission_origin, near_clip_point, offset_floor,
                    past_hidden_emitters, scene_bounds, spawn_ray, spawn_ray_to)
 from .search import group_starts
-from .thin_lens import kernel_camera
 from .support import (check_scene, has_spectral_response, non_reciprocal_warnings,
                       sampler_warnings, vertex_layout)
+from .thin_lens import kernel_camera
 from .vertex_cache import (LightVertices, LightVerticesWithDerivatives, VertexCache,
                            bytes_per_vertex, round_down_coarse, round_up_coarse)
 

@@ -6,7 +6,9 @@ was started") and both integrators traced their kernels every pass with such a c
 128x128 cornell_box pass: 43 against 29 ms). ``ThinLens`` is the same camera model rebuilt
 from the sensor's public parameters, every one of them an array the recording takes as an
 input: the kernels call its ``sample_ray`` and ``sample_direction`` in place of the sensor's.
-``tests/test_thin_lens.py`` checks both against the sensor's own, value for value.
+``tests/test_thin_lens.py`` checks both against the sensor's own: the rays bit for bit, the
+camera connections to float32 rounding, but for one deliberate difference (points nearer than
+the near clip plane, see ``sample_direction``).
 
 The model (Pharr, Jakob and Humphreys, PBRT 3rd ed., 6.2.3; Mitsuba's ``thinlens``): a ray
 leaves a point of the aperture disk of radius ``R`` toward the point of the plane in focus
