@@ -734,6 +734,20 @@ def test_directional_area_light_matches_ptracer(technique):
             debug_technique=technique)
 
 
+def test_projector_scene_records_its_kernels():
+    """A projector scene's kernels are frozen (Mitsuba's projector sample_ray cannot be
+    recorded; the table draws its rays itself) and give the traced kernels' image."""
+    from test_emitters import projector_light
+    scene = mi.load_dict(diffuse_box(res=16, spp=1, closed=True, emitter=projector_light()))
+    integ = load_integrator("lvc_bpt", max_depth=4)
+    frozen = [np.asarray(mi.render(scene, integrator=integ, spp=2, seed=s)) for s in (1, 2)]
+    assert not any(kernel.traced for kernel in integ._frozen.values())
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        traced = np.asarray(mi.render(scene, integrator=load_integrator("lvc_bpt", max_depth=4),
+                                      spp=2, seed=2))
+    np.testing.assert_array_equal(frozen[-1], traced)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["directional", "constant", "envmap", "low sunsky"])
 def test_infinite_light_matches_path(kind, env_file):
