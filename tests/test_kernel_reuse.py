@@ -5,6 +5,7 @@ count) must enter a kernel as an opaque value, not as a literal: a literal compi
 every pass (7 to 11 ms each on these machines) and fills Dr.Jit's kernel cache on disk. The
 kernels of the passes after the first ones must be found in Dr.Jit's kernel cache (run with an
 empty one, as in CI, for the check to bite: a kernel cached by an earlier run is found too)."""
+import gc
 import os
 
 import drjit as dr
@@ -35,6 +36,10 @@ def thin_lens_scene_file(tmp_path) -> str:
                                     {"type": "lvc_bpt", "thin lens": True}],
                          ids=["lvc_bpt", "bslc_bpt", "bslc_bpt st_images", "lvc_bpt thin lens"])
 def test_passes_compile_no_new_kernels(params, tmp_path):
+    # Scenes that earlier tests left for the garbage collector are collected first: a vcall
+    # records the Mitsuba objects alive, so a scene freed during the later passes records the
+    # kernels again, and they compile (four kernels in a spectral suite run, reproduced).
+    gc.collect()
     params = dict(params)
     thin_lens = params.pop("thin lens", False)
     scene = mi.load_file(thin_lens_scene_file(tmp_path) if thin_lens
