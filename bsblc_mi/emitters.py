@@ -97,7 +97,7 @@ class EmitterTable:
         sphere_outside2 = [0.0] * size   # squared distance beyond which it samples a cone
         textured = [0] * size            # 1: an area light with spatially varying radiance
         position = [[0.0] * size for _ in range(3)]  # a projector's pinhole
-        self.projectors = []             # (registry id, _ProjectorImage) of each projector
+        self.projectors = []             # (registry id, irradiance texture) of each projector
         self.directional_areas = []      # (registry id, radiance texture)
         total_weight = sum(float(e.sampling_weight()) for e in emitters)
         for e, i in zip(emitters, ids):
@@ -142,10 +142,10 @@ class EmitterTable:
                         sphere_center[k][i] = center[k]
                     sphere_radius[i], sphere_outside2[i] = radius, outside2
             elif kind[i] == PROJECTOR:
-                origin, inv_area[i], image = self._projector(e)
+                origin, inv_area[i], texture = self._projector(e)
                 for k in range(3):
                     position[k][i] = origin[k]
-                self.projectors.append((i, image))
+                self.projectors.append((i, texture))
             elif kind[i] == SPOT:
                 cutoff = float(dr.ravel(mi.traverse(e)["cutoff_angle"])[0])
                 cos_cutoff = math.cos(math.radians(cutoff))
@@ -204,8 +204,7 @@ class EmitterTable:
     @staticmethod
     def _projector(emitter: mi.Emitter) -> tuple:
         """A projector's pinhole, the inverse area of its image on the plane at unit distance,
-        and its ``_ProjectorImage`` (its irradiance texture, whose ``pdf_position`` is the
-        density of its uv samples, and the map between uv and directions).
+        and its irradiance texture (whose ``pdf_position`` is the density of its uv samples).
 
         The area comes from Mitsuba's own mapping of directions to the image (the uv its
         ``sample_direction`` gives for points one unit along the axis and slightly off it):
@@ -221,7 +220,10 @@ class EmitterTable:
                 f"a 'projector' whose to_world scales (axis lengths {scales[0]:.4g}, "
                 f"{scales[1]:.4g}, {scales[2]:.4g}) is not supported: Mitsuba's own path and "
                 "ptracer render it differently; remove the scale (set the image with 'fov')")
-        try:  # a procedural image: Mitsuba's projector cannot sample it (its ptracer fails too)
+        # A procedural image: Mitsuba's projector cannot sample it (its ptracer fails too). The
+        # probe also builds the image's sampling distribution, which Mitsuba builds on first use:
+        # built inside a recording, Dr.Jit cannot record the light kernel (it was traced).
+        try:
             si = dr.zeros(mi.SurfaceInteraction3f, 1)
             texture.sample_spectrum(si, dr.zeros(type(si.wavelengths), 1))
             texture.sample_position(mi.Point2f(0.5))
@@ -237,11 +239,8 @@ class EmitterTable:
                                       for x, y in local]) for r in range(3)])
         ds, _ = emitter.sample_direction(it, mi.Point2f(0.5))
         uv = np.asarray(ds.uv, dtype=np.float64)
-        # uv = uv0 + (du/dx x, dv/dy y) for the point (x, y, 1) of the camera's plane z = 1
-        du_dx, dv_dy = (uv[0, 1] - uv[0, 0]) / step, (uv[1, 2] - uv[1, 0]) / step
-        image = _ProjectorImage(emitter, texture, origin, [m[0:3], m[4:7], m[8:11]],
-                                (uv[0, 0], uv[1, 0]), (du_dx, dv_dy))
-        return origin, abs(du_dx * dv_dy), image
+        width, height = step / abs(uv[0, 1] - uv[0, 0]), step / abs(uv[1, 2] - uv[1, 0])
+        return origin, 1.0 / (width * height), texture
 
     def directional_area_radiance(self, emitter: mi.EmitterPtr, si: mi.SurfaceInteraction3f,
                                   active: mi.Bool) -> mi.Spectrum:
@@ -252,29 +251,6 @@ class EmitterTable:
             mine = active & (idx == i)
             value = dr.select(mine, texture.eval(si, mine), value)
         return value
-
-    def sample_ray(self, scene: mi.Scene, emitter: mi.EmitterPtr, time, position_sample,
-                   direction_sample):
-        """Each lane's emitter's ``sample_ray`` (ray, weight). Dr.Jit cannot record Mitsuba's
-        projector ``sample_ray``, and a call through the pointers traces every emitter's: in
-        a scene with a projector the emitters are called one by one, the projectors'
-        rays drawn by ``_ProjectorImage.sample_ray`` (the same rays and weights)."""
-        if not self.projectors:
-            return emitter.sample_ray(time, 0.5, position_sample, direction_sample)
-        images = dict(self.projectors)
-        ray = dr.zeros(mi.Ray3f, dr.width(position_sample))
-        weight = dr.zeros(mi.Spectrum, dr.width(position_sample))
-        idx = self._index(emitter)
-        for e in scene.emitters():
-            i = int(self._index(mi.EmitterPtr(e))[0])
-            mine = idx == i
-            if i in images:
-                r, w = images[i].sample_ray(time, direction_sample, mine)
-            else:
-                r, w = e.sample_ray(time, 0.5, position_sample, direction_sample, mine)
-            ray = dr.select(mine, r, ray)
-            weight = dr.select(mine, w, weight)
-        return ray, weight
 
     def _projector_pdf(self, emitter: mi.EmitterPtr, d_out: mi.Vector3f, inv_image_area: mi.Float,
                        active: mi.Bool) -> mi.Float:
@@ -289,9 +265,9 @@ class EmitterTable:
         cos_theta = dr.dot(dr.normalize(ds.n), d_out)  # (the axis as to_world maps it)
         inside = active & (cos_theta > 0) & dr.all((ds.uv >= 0) & (ds.uv <= 1))
         pdf_uv = mi.Float(0.0)
-        for i, image in self.projectors:  # (a scene holds few projectors)
+        for i, texture in self.projectors:  # (a scene holds few projectors)
             mine = inside & (idx == i)
-            pdf_uv = dr.select(mine, image.texture.pdf_position(ds.uv, mine), pdf_uv)
+            pdf_uv = dr.select(mine, texture.pdf_position(ds.uv, mine), pdf_uv)
         return dr.select(inside, pdf_uv * inv_image_area / (cos_theta * dr.square(cos_theta)),
                          0.0)
 
@@ -414,38 +390,6 @@ class EmitterTable:
         kind = self.lookup(emitter, active)[0]
         return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
                 | (kind == DIRECTIONAL_AREA))
-
-
-class _ProjectorImage:
-    """A projector's image: its irradiance texture and the map between the image's uv and
-    directions (the camera's plane z = 1, ``uv = uv0 + (du/dx x, dv/dy y)``), measured from
-    Mitsuba's own ``sample_direction`` (``EmitterTable._projector``)."""
-
-    def __init__(self, emitter, texture, origin, axes, uv0, slopes):
-        self.emitter, self.texture = emitter, texture
-        self.origin = mi.Point3f(*origin)
-        self.axes = [mi.Vector3f(*a) for a in axes]  # to_world's columns (unit: not scaled)
-        self.uv0, self.slopes = uv0, slopes
-
-    def sample_ray(self, time, direction_sample: mi.Point2f, active: mi.Bool):
-        """A ray toward a point of the image drawn by the texture (as Mitsuba's projector
-        draws it), with the weight ``I / p_w`` of its intensity ``I`` (Mitsuba's
-        ``sample_direction`` from one unit along the ray) over the density of its direction,
-        ``p_uv / (A cos^3 theta)`` with ``A = 1 / |du/dx dv/dy|``."""
-        uv, pdf_uv = self.texture.sample_position(direction_sample, active)
-        x = (uv.x - self.uv0[0]) / self.slopes[0]
-        y = (uv.y - self.uv0[1]) / self.slopes[1]
-        local = dr.normalize(mi.Vector3f(x, y, 1.0))
-        d = self.axes[0] * local.x + self.axes[1] * local.y + self.axes[2] * local.z
-        ray = mi.Ray3f(mi.Point3f(self.origin), d)
-        ray.time = time
-        it = dr.zeros(mi.Interaction3f, dr.width(d))
-        it.p = self.origin + d
-        it.time = time
-        _, intensity = self.emitter.sample_direction(it, mi.Point2f(0.5), active)
-        pdf_w = pdf_uv * abs(self.slopes[0] * self.slopes[1]) / dr.power(local.z, 3)
-        weight = dr.select(active & (pdf_w > 0), intensity / pdf_w, 0.0)
-        return ray, weight
 
 
 def _to_world(obj) -> list:

@@ -721,8 +721,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         idx, _, _ = scene.sample_emitter(sampler.next_1d())
         emitter = dr.gather(mi.EmitterPtr, scene.emitters_dr(), idx)
         position_sample, direction_sample = sampler.next_2d(), sampler.next_2d()
-        ray, ray_weight = table.sample_ray(scene, emitter, time, position_sample,
-                                           direction_sample)
+        ray, ray_weight = emitter.sample_ray(time, 0.5, position_sample, direction_sample)
         # A spot light whose to_world scales gives a direction of that length (the weight is
         # the unscaled light's, as path and ptracer render it): +8% at scale 2 before this.
         ray.d = dr.normalize(ray.d)

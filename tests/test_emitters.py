@@ -294,38 +294,6 @@ def test_projector_of_a_uniform_image_has_the_analytic_density(fov):
     assert np.all(pdf[outside] == 0)
 
 
-@pytest.mark.parametrize("fov", [10.0, 50.0, 120.0])
-def test_table_samples_mitsubas_rays_in_a_scene_with_a_projector(fov):
-    """With a projector in the scene the table draws the emission rays emitter by emitter (a
-    call through the pointers traces the projector's sample_ray, which Dr.Jit cannot record):
-    the projector's own rays are Mitsuba's, directions to float32 rounding and weights to
-    3e-5; the area light's lanes are its sample_ray's, bit for bit."""
-    scene = mi.load_dict(diffuse_box(light_size=LIGHT_HALF, occluder=False,
-                                     emitter=projector_light(fov=fov)))
-    table = EmitterTable(scene)
-    projector, area = sorted(scene.emitters(), key=lambda e: e.class_name() != "Projector")
-    sampler = _samples(11)
-    pos, direction = sampler.next_2d(), sampler.next_2d()
-    even = mi.Bool(np.arange(N) % 2 == 0)
-    ptr = dr.select(even, mi.EmitterPtr(area), mi.EmitterPtr(projector))
-    ray, weight = table.sample_ray(scene, ptr, 0.0, pos, direction)
-    theirs = {e.class_name(): e.sample_ray(0.0, 0.5, pos, direction) for e in (projector, area)}
-    odd, ev = ~np.asarray(even), np.asarray(even)
-
-    def lanes(x):  # (a width-1 array stands for all lanes)
-        x = np.asarray(x)
-        return np.broadcast_to(x, x.shape[:-1] + (N,))
-
-    p_ray, p_weight = theirs["Projector"]
-    for ours, mitsuba in ((ray.o, p_ray.o), (ray.d, p_ray.d)):
-        np.testing.assert_allclose(lanes(ours)[:, odd], lanes(mitsuba)[:, odd], atol=1e-6)
-    if not mi.is_spectral:  # (its weight is re-evaluated at the pass's wavelengths there)
-        np.testing.assert_allclose(lanes(weight)[:, odd], lanes(p_weight)[:, odd], rtol=3e-5)
-    a_ray, a_weight = theirs["AreaLight"]
-    for ours, mitsuba in ((ray.o, a_ray.o), (ray.d, a_ray.d), (weight, a_weight)):
-        np.testing.assert_array_equal(lanes(ours)[:, ev], lanes(mitsuba)[:, ev])
-
-
 @pytest.mark.parametrize("change, message", [
     ({"to_world": _PROJECTOR_TO_WORLD @ mi.ScalarTransform4f().scale(2)}, "scales"),
     ({"irradiance": {"type": "checkerboard"}}, "Checkerboard")])

@@ -734,11 +734,17 @@ def test_directional_area_light_matches_ptracer(technique):
             debug_technique=technique)
 
 
-def test_projector_scene_records_its_kernels():
-    """A projector scene's kernels are frozen (Mitsuba's projector sample_ray cannot be
-    recorded; the table draws its rays itself) and give the traced kernels' image."""
+def test_projector_scene_records_its_kernels_and_follows_a_move():
+    """A projector scene's kernels are frozen (Mitsuba builds the image's sampling distribution
+    on first use; inside a recording Dr.Jit could not record the light kernel, which was then
+    traced: the emitter table builds it first), give the traced kernels' image, and a moved
+    projector reaches the replays (bit-identical to a fresh traced render at the new pose)."""
     from test_emitters import projector_light
-    scene = mi.load_dict(diffuse_box(res=16, spp=1, closed=True, emitter=projector_light()))
+
+    def box(**change):
+        return mi.load_dict(diffuse_box(res=16, spp=1, closed=True,
+                                        emitter=projector_light(**change)))
+    scene = box()
     integ = load_integrator("lvc_bpt", max_depth=4)
     frozen = [np.asarray(mi.render(scene, integrator=integ, spp=2, seed=s)) for s in (1, 2)]
     assert not any(kernel.traced for kernel in integ._frozen.values())
@@ -746,6 +752,16 @@ def test_projector_scene_records_its_kernels():
         traced = np.asarray(mi.render(scene, integrator=load_integrator("lvc_bpt", max_depth=4),
                                       spp=2, seed=2))
     np.testing.assert_array_equal(frozen[-1], traced)
+    moved = mi.ScalarTransform4f().look_at(origin=[-0.3, 0.6, 0.1], target=[0.2, -1, -0.3],
+                                           up=[0, 0, 1])
+    params = mi.traverse(scene)
+    params["extra_emitter.to_world"] = moved
+    params.update()
+    replayed = np.asarray(mi.render(scene, integrator=integ, spp=2, seed=3))
+    with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
+        reference = np.asarray(mi.render(box(to_world=moved), integrator=load_integrator(
+            "lvc_bpt", max_depth=4), spp=2, seed=3))
+    np.testing.assert_array_equal(replayed, reference)
 
 
 @pytest.mark.slow
