@@ -214,10 +214,10 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
                              bslc_at_z=mi.Bool(True), roulette_p=p)
         value = self.discard_nonfinite(value, accept)
         if self.keep_st_images:
-            self.put_st_connections(value, y.path_length + 1, zc.path_length + 1,
-                                    dr.gather(mi.Point2f, pos, dr.gather(mi.UInt32, lanes,
-                                                                         cand.eye)),
-                                    wavelengths)
+            self.put_st_pairs(lambda s, t: s >= 2 and t >= 2, value, y.path_length + 1,
+                              zc.path_length + 1,
+                              dr.gather(mi.Point2f, pos, dr.gather(mi.UInt32, lanes, cand.eye)),
+                              wavelengths)
         # Counted on the device, read after the value's kernel (which computes both) has run.
         accepted = dr.zeros(mi.UInt32, 1)
         dr.scatter_reduce(dr.ReduceOp.Add, accepted, mi.UInt32(1), mi.UInt32(0), accept)

@@ -242,6 +242,33 @@ class EmitterTable:
         width, height = step / abs(uv[0, 1] - uv[0, 0]), step / abs(uv[1, 2] - uv[1, 0])
         return origin, 1.0 / (width * height), texture
 
+    def emitted(self, emitter: mi.EmitterPtr, ray: mi.Ray3f, ps_light: mi.PositionSample3f,
+                wavelengths, time) -> mi.Spectrum:
+        """Emitted radiance (area, directional area, environment), intensity (point, spot,
+        projector) or irradiance (directional) along a light subpath's first ``ray`` at
+        ``wavelengths`` (``ps_light``: its point on an area light)."""
+        kind = self.lookup(emitter, True)[0]
+        n = dr.width(ray.o)
+        is_area = kind == AREA
+        si = mi.SurfaceInteraction3f(ps_light, wavelengths)
+        si.wi = dr.select(is_area, si.to_local(ray.d), ray.d)  # environment: world, toward the scene
+        si.time = time
+        value = emitter.eval(si, is_area | (kind == ENVIRONMENT))
+        # Delta lights: Mitsuba's NEE weight from a point one unit along the ray is I / 1^2
+        # (point, spot, projector) or the irradiance (directional); its pdf is 1 (delta).
+        it = dr.zeros(mi.Interaction3f, n)
+        it.p = ray.o + ray.d
+        it.time = time
+        it.wavelengths = wavelengths
+        delta = (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
+        _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
+        value = dr.select(delta, w_delta, value)
+        if self.directional_areas:
+            collimated = kind == DIRECTIONAL_AREA
+            value = dr.select(collimated, self.directional_area_radiance(emitter, si, collimated),
+                              value)
+        return value
+
     def directional_area_radiance(self, emitter: mi.EmitterPtr, si: mi.SurfaceInteraction3f,
                                   active: mi.Bool) -> mi.Spectrum:
         """The radiance of a directional area light at ``si`` (its point, wavelengths)."""

@@ -754,7 +754,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # sample_ray's weight belongs to the emitter's own wavelength sample (and holds its
             # 1 / pdf(lambda)); the pass shares the sensor's wavelengths: re-evaluate there.
             # An infinite light's weight holds the area of Mitsuba's disk, not of ours.
-            emitted = self._emitted(table, emitter, kind, ray, ps_light, wavelengths, time) \
+            emitted = table.emitted(emitter, ray, ps_light, wavelengths, time) \
                 * cos_light / emission_pdf_w
             beta = emitted if mi.is_spectral else dr.select(is_finite, beta, emitted)
         dVC = dr.select(is_delta, 0.0,
@@ -805,32 +805,6 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             prev_p = si.p
             ray = spawn_ray(si, wo_world, self._ray_floor)
         return cache.buffers()
-
-    @staticmethod
-    def _emitted(table, emitter, kind, ray, ps_light, wavelengths, time) -> mi.Spectrum:
-        """Emitted radiance (area, directional area, environment), intensity (point, spot,
-        projector) or irradiance (directional) along ``ray`` at ``wavelengths``."""
-        from .emitters import DIRECTIONAL, DIRECTIONAL_AREA, ENVIRONMENT, POINT, PROJECTOR, SPOT
-        n = dr.width(ray.o)
-        is_area = kind == AREA
-        si = mi.SurfaceInteraction3f(ps_light, wavelengths)
-        si.wi = dr.select(is_area, si.to_local(ray.d), ray.d)  # environment: world, toward the scene
-        si.time = time
-        value = emitter.eval(si, is_area | (kind == ENVIRONMENT))
-        # Delta lights: Mitsuba's NEE weight from a point one unit along the ray is I / 1^2
-        # (point, spot, projector) or the irradiance (directional); its pdf is 1 (delta).
-        it = dr.zeros(mi.Interaction3f, n)
-        it.p = ray.o + ray.d
-        it.time = time
-        it.wavelengths = wavelengths
-        delta = (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
-        _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
-        value = dr.select(delta, w_delta, value)
-        if dr.hint(bool(table.directional_areas), mode="scalar"):
-            collimated = kind == DIRECTIONAL_AREA
-            value = dr.select(collimated,
-                              table.directional_area_radiance(emitter, si, collimated), value)
-        return value
 
     def scatter(self, sampler, ctx, si, bsdf, beta, dVCM, dVC, depth, active, adjoint: bool,
                 rr_scale=1.0):
@@ -894,11 +868,8 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         pos = uv + mi.Vector2f(film.crop_offset())  # film coordinates
         if self.keep_st_images:  # (s, 1): s - 1 segments from the light to the vertex
             s = cache.vertices.gather(lanes, active).path_length + 1  # (no size literal)
-            blocks = {pair: block for pair, block in self._st_blocks.items() if pair[1] == 1}
-            with in_lane_order(list(blocks.values()), pos, value, active, s):
-                for (s_pair, _), block in blocks.items():
-                    block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0,
-                              alpha=0.0, active=active & (s == s_pair))
+            self.put_st_pairs(lambda s_pair, t_pair: t_pair == 1, value, s, 1, pos,
+                              wavelengths, active)
         on_gpu = dr.backend_v(value) != dr.JitBackend.LLVM
         if on_gpu and film.rfilter().class_name() == "BoxFilter":
             self.splat_in_order(splat_block, film, uv, value, wavelengths, active)
@@ -1060,16 +1031,17 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 block.put(pos=pos, wavelengths=wavelengths, value=dr.select(discarded, 0.0, value),
                           weight=1.0, alpha=alpha if (s, t) == (0, 2) else 0.0)
 
-    def put_st_connections(self, value: mi.Spectrum, s: mi.UInt32, t: mi.UInt32,
-                           pos: mi.Point2f, wavelengths) -> None:
-        """Puts connections made outside the eye kernel (the BSLC roulette's, ``s``, ``t`` per
-        lane) into the blocks of ``st_images``: weight 0, as into the main eye block."""
-        blocks = {pair: block for pair, block in self._st_blocks.items()
-                  if pair[0] >= 2 and pair[1] >= 2}
-        with in_lane_order(list(blocks.values()), value, s, t, pos):
+    def put_st_pairs(self, among, value: mi.Spectrum, s, t, pos: mi.Point2f, wavelengths,
+                     active=True) -> None:
+        """Puts each lane's ``value`` into the ``st_images`` block of its pair ``(s, t)``, among
+        the blocks whose pair satisfies ``among(s, t)``, with weight 0: light tracing's (the
+        splats) and connections made outside the eye kernel (the BSLC roulette's, as into the
+        main eye block)."""
+        blocks = {pair: block for pair, block in self._st_blocks.items() if among(*pair)}
+        with in_lane_order(list(blocks.values()), pos, value, s, t, active):
             for (s_pair, t_pair), block in blocks.items():
                 block.put(pos=pos, wavelengths=wavelengths, value=value, weight=0.0, alpha=0.0,
-                          active=(s == s_pair) & (t == t_pair))
+                          active=active & (s == s_pair) & (t == t_pair))
 
     def connectable_counts(self, cache: VertexCache, n_light: int) -> mi.UInt32:
         """``counts[i]``: the cached vertices whose light subpath has at most ``i + 1`` segments

@@ -203,39 +203,32 @@ def _channel_names(film: mi.Film, n_channels: int) -> List[str]:
 
 def _normalized_storage(film: mi.Film):
     """The film's raw storage (``film.develop(raw=True)``: the stored channels, then the weight)
-    with each pixel divided by its weight, flat in float64 on the device, and its shape; or
-    ``(None, None)`` for a film without one.
+    with each pixel divided by its weight (so its weight channel is 1), flat in float64 on the
+    device, and its channel count; or ``(None, None)`` for a film without one.
 
     Why: a film's development is this, converted linearly to its pixel format; the passes' mean
-    of it, stored back with weight 1 (``film_storage.store_raw``), makes the film develop the
-    mean image, so ``film.write()`` after a progressive render writes what it returned."""
+    of it, stored back (``film_storage.store_raw``), makes the film develop the mean image, so
+    ``film.write()`` after a progressive render writes what it returned."""
     try:
         raw = film.develop(raw=True)
     except Exception:
         return None, None
-    height, width, stored = raw.shape
-    channels = stored - 1
-    index = dr.arange(mi.UInt32, height * width * channels)
-    pixel, channel = index // channels, index % channels
-    value = dr.gather(mi.Float, raw.array, pixel * stored + channel)
-    weight = dr.gather(mi.Float, raw.array, pixel * stored + channels)
+    stored = raw.shape[2]
+    index = dr.arange(mi.UInt32, dr.width(raw.array))
+    channel = index % stored
+    weight = dr.gather(mi.Float, raw.array, index - channel + stored - 1)
     # A weight of 0 (no eye sample, e.g. ptracer) develops as 1.
-    return mi.Float64(value) / mi.Float64(dr.select(weight != 0, weight, 1.0)), \
-        (height, width, channels)
+    value = mi.Float64(raw.array) / mi.Float64(dr.select(weight != 0, weight, 1.0))
+    return dr.select(channel == stored - 1, 1.0, value), stored
 
 
-def _store_mean(film: mi.Film, storage_mean, shape) -> None:
+def _store_mean(film: mi.Film, storage_mean, stored: int) -> None:
     """Leaves ``film`` holding the mean of the passes (``_normalized_storage``); a film it
     cannot be put back into is left as it is, with a warning (the returned image is the mean
     either way)."""
     from .film_storage import store_raw
-    height, width, channels = shape
-    index = dr.arange(mi.UInt32, height * width * (channels + 1))
-    pixel, channel = index // (channels + 1), index % (channels + 1)
-    mean = dr.gather(mi.Float, mi.Float(storage_mean), pixel * channels + channel,
-                     channel < channels)
     try:
-        store_raw(film, dr.select(channel < channels, mean, 1.0), channels + 1)
+        store_raw(film, mi.Float(storage_mean), stored)
     except Exception as error:
         mi.Log(mi.LogLevel.Warn, "render_progressive: the film keeps the last pass's image, "
                f"not the mean of the passes ({error})")
@@ -333,7 +326,7 @@ def render_progressive(scene: mi.Scene,
     # On the device, in float64: the sum of spp_i * image_i and the same sum of the film's
     # storage (one small kernel per pass; copies to the host only for a callback's image).
     total = storage_total = None
-    shape = storage_shape = None
+    shape = stored_channels = None
     strategy_totals: Dict[str, Any] = {}  # the same sums of each strategy image
     spp_done, seeds, stats = 0, [], {}
     first_pass_s = 0.0
@@ -348,7 +341,7 @@ def render_progressive(scene: mi.Scene,
             shape = tuple(image.shape)
             new_total = _add(total, mi.Float64(image.array), pass_spp)
             if film_mean:
-                storage, storage_shape = _normalized_storage(film)
+                storage, stored_channels = _normalized_storage(film)
                 film_mean = storage is not None  # (a film without one once: never stored)
             new_storage = _add(storage_total, storage, pass_spp) if film_mean else None
             new_strategies = {key: _add(strategy_totals.get(key), mi.Float64(value.array),
@@ -384,7 +377,7 @@ def render_progressive(scene: mi.Scene,
     elapsed = time.perf_counter() - start
     # (An interrupted pass has cleared the film: then one completed pass is put back too.)
     if storage_total is not None and (len(seeds) > 1 or interrupted):
-        _store_mean(film, storage_total / spp_done, storage_shape)
+        _store_mean(film, storage_total / spp_done, stored_channels)
 
     mean = None if total is None else _host_mean(total, spp_done, shape)
     if mean is None:
