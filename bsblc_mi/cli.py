@@ -13,13 +13,10 @@ helpers :func:`setup_variant`, :func:`parse_defines`, :func:`parse_params`, :fun
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib.util
 import os
 import re
-import signal
 import sys
-import threading
 import tempfile
 import traceback
 from typing import Any, Dict, List, Optional, Sequence
@@ -287,11 +284,11 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
     printer = ProgressPrinter(enabled=not args.quiet)
     try:
-        with stop_between_passes(printer) as progress:
-            result = render_progressive(scene, integrator=integrator, sensor=args.sensor,
-                                        spp=args.spp, time_budget=args.time,
-                                        spp_per_pass=args.spp_per_pass, seed=args.seed,
-                                        progress=progress)
+        # (Ctrl-C ends the render after its pass, a second one at once: render_progressive)
+        result = render_progressive(scene, integrator=integrator, sensor=args.sensor,
+                                    spp=args.spp, time_budget=args.time,
+                                    spp_per_pass=args.spp_per_pass, seed=args.seed,
+                                    progress=printer)
     finally:
         printer.finish()
     if result.passes == 0:
@@ -326,37 +323,6 @@ def _cmd_render(args: argparse.Namespace) -> int:
             print(f"bsblc: warning: {nonfinite} non-finite samples were discarded",
                   file=sys.stderr)
     return EXIT_INTERRUPTED if result.interrupted else 0
-
-
-@contextlib.contextmanager
-def stop_between_passes(progress):
-    """Ctrl-C stops the render after the pass it interrupts, a second one at once.
-
-    Why: a ``KeyboardInterrupt`` raised inside the Python code that Mitsuba and Dr.Jit call
-    back from C++ (an integrator's ``render``, a frozen function's state) can leave a lock of
-    theirs held, and the process hung (seen once in a test run). The first Ctrl-C only sets a
-    flag; the progress call after the pass, plain Python, raises the interrupt, which
-    ``render_progressive`` takes as the end of the render. Yields the progress function."""
-    if threading.current_thread() is not threading.main_thread():
-        yield progress  # (signal handlers belong to the main thread)
-        return
-    requested = threading.Event()
-
-    def on_sigint(signum, frame):
-        if requested.is_set():
-            raise KeyboardInterrupt
-        requested.set()
-
-    def checked(info):
-        progress(info)
-        if requested.is_set():
-            raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield checked
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def strategy_image_path(output: str, name: str) -> str:

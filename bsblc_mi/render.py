@@ -9,13 +9,23 @@ in float64 (one small kernel per pass; a copy to the host only where a callback 
 image), so the mean of ``K`` passes is the float64 mean of ``K`` separate ``mi.render`` calls with
 those seeds, rounded once to float32. The film's storage is averaged the same way and put back,
 so the film holds the mean too.
+
+Ctrl-C (SIGINT) ends the render after the pass it interrupts: a ``KeyboardInterrupt`` raised
+inside the Python code that Mitsuba and Dr.Jit call back from C++ (an integrator's ``render``,
+a frozen function's state) can leave a lock of theirs held, and the process hung (seen once in a
+test run of the CLI). So while the passes run, the first Ctrl-C only sets a flag that is read
+between passes, in plain Python; a second one interrupts at once (:func:`_stop_between_passes`).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import os
+import signal
+import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
@@ -265,6 +275,33 @@ def _positive(name: str, value: Optional[Union[int, float]], integral: bool) -> 
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
 
+@contextlib.contextmanager
+def _stop_between_passes():
+    """While active, the first SIGINT asks the render to stop after its pass, a second one
+    raises ``KeyboardInterrupt`` at once. Yields a function that says whether a stop was asked.
+
+    Only where SIGINT has Python's default handler and on the main thread (where signal
+    handlers run): a program's (or a notebook's) own handler is left alone."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield lambda: False
+        return
+    requested = threading.Event()
+
+    def on_sigint(signum, frame):
+        if requested.is_set():
+            raise KeyboardInterrupt
+        requested.set()
+        print("\nbsblc_mi: Ctrl-C: stopping after this pass (Ctrl-C again stops at once)",
+              file=sys.stderr, flush=True)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield requested.is_set
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def render_progressive(scene: mi.Scene,
                        integrator: Optional[mi.Integrator] = None,
                        sensor: Union[int, mi.Sensor] = 0,
@@ -294,8 +331,11 @@ def render_progressive(scene: mi.Scene,
             ``KeyboardInterrupt`` to stop.
 
     Returns:
-        The accumulated :class:`ProgressiveResult`. On ``KeyboardInterrupt`` (Ctrl-C) the passes
-        completed so far are returned with ``interrupted=True`` (a zero image if none completed).
+        The accumulated :class:`ProgressiveResult`. Ctrl-C ends the render after the pass it
+        interrupts, a second Ctrl-C at once (on the main thread, where SIGINT has Python's
+        default handler; elsewhere at once); either way, and on a ``KeyboardInterrupt`` from
+        ``callback`` or ``progress``, the passes completed so far are returned with
+        ``interrupted=True`` (a zero image if none completed).
         The sensor's film is left holding the mean image too (``film.develop()``, ``write()``),
         except for integrators with AOVs (``aov``, ``moment``), whose film holds the last pass.
 
@@ -332,48 +372,52 @@ def render_progressive(scene: mi.Scene,
     first_pass_s = 0.0
     interrupted = False
     start = time.perf_counter()
-    try:
-        while True:
-            pass_spp = spp_per_pass if spp is None else min(spp_per_pass, spp - spp_done)
-            pass_seed = seed + len(seeds)
-            image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
-                              spp=pass_spp, seed=pass_seed)
-            shape = tuple(image.shape)
-            new_total = _add(total, mi.Float64(image.array), pass_spp)
-            if film_mean:
-                storage, stored_channels = _normalized_storage(film)
-                film_mean = storage is not None  # (a film without one once: never stored)
-            new_storage = _add(storage_total, storage, pass_spp) if film_mean else None
-            new_strategies = {key: _add(strategy_totals.get(key), mi.Float64(value.array),
-                                        pass_spp)
-                              for key, value in _strategy_images(integrator).items()}
-            dr.eval(new_total, new_storage, new_strategies)
-            # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
-            total, storage_total, strategy_totals, spp_done, seeds = (
-                new_total, new_storage, new_strategies, spp_done + pass_spp,
-                seeds + [pass_seed])
-            elapsed = time.perf_counter() - start
-            if len(seeds) == 1:
-                first_pass_s = elapsed
-            last_stats = getattr(integrator, "last_stats", None)
-            if isinstance(last_stats, Mapping):
-                stats = merge_stats(stats, last_stats, len(seeds))
-            if progress is not None:
-                progress(PassInfo(len(seeds) - 1, spp_done, spp, elapsed, time_budget))
-            if callback is not None:
-                callback(len(seeds) - 1, _host_mean(total, spp_done, shape), elapsed)
-            if spp is not None and spp_done >= spp:
-                break
-            if time_budget is not None and elapsed >= time_budget:
-                break
-    except KeyboardInterrupt:
-        interrupted = True
-    except Exception as e:
-        if not _caused_by_interrupt(e):
-            raise
-        interrupted = True  # Ctrl-C inside mi.render's dr.custom arrives wrapped in RuntimeError
-    finally:
-        sampler.set_sample_count(scene_spp)
+    with _stop_between_passes() as stop_requested:
+        try:
+            while True:
+                pass_spp = spp_per_pass if spp is None else min(spp_per_pass, spp - spp_done)
+                pass_seed = seed + len(seeds)
+                image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
+                                  spp=pass_spp, seed=pass_seed)
+                shape = tuple(image.shape)
+                new_total = _add(total, mi.Float64(image.array), pass_spp)
+                if film_mean:
+                    storage, stored_channels = _normalized_storage(film)
+                    film_mean = storage is not None  # (a film without one once: never stored)
+                new_storage = _add(storage_total, storage, pass_spp) if film_mean else None
+                new_strategies = {key: _add(strategy_totals.get(key), mi.Float64(value.array),
+                                            pass_spp)
+                                  for key, value in _strategy_images(integrator).items()}
+                dr.eval(new_total, new_storage, new_strategies)
+                # One assignment after the pass is complete: Ctrl-C never leaves half a pass in.
+                total, storage_total, strategy_totals, spp_done, seeds = (
+                    new_total, new_storage, new_strategies, spp_done + pass_spp,
+                    seeds + [pass_seed])
+                elapsed = time.perf_counter() - start
+                if len(seeds) == 1:
+                    first_pass_s = elapsed
+                last_stats = getattr(integrator, "last_stats", None)
+                if isinstance(last_stats, Mapping):
+                    stats = merge_stats(stats, last_stats, len(seeds))
+                if progress is not None:
+                    progress(PassInfo(len(seeds) - 1, spp_done, spp, elapsed, time_budget))
+                if callback is not None:
+                    callback(len(seeds) - 1, _host_mean(total, spp_done, shape), elapsed)
+                if spp is not None and spp_done >= spp:
+                    break
+                if time_budget is not None and elapsed >= time_budget:
+                    break
+                if stop_requested():  # Ctrl-C during the pass: it is complete, stop here
+                    interrupted = True
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        except Exception as e:
+            if not _caused_by_interrupt(e):
+                raise
+            interrupted = True  # Ctrl-C inside mi.render's dr.custom arrives wrapped in RuntimeError
+        finally:
+            sampler.set_sample_count(scene_spp)
     elapsed = time.perf_counter() - start
     # (An interrupted pass has cleared the film: then one completed pass is put back too.)
     if storage_total is not None and (len(seeds) > 1 or interrupted):

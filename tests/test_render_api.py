@@ -3,6 +3,9 @@ mi.render calls, time budget, Ctrl-C, stats), EXR files (roundtrip, metadata, at
 independent reader) and a smoke render of every example scene with Mitsuba's `path`."""
 import glob
 import os
+import signal
+import threading
+import time
 
 import mitsuba as mi
 import numpy as np
@@ -186,6 +189,70 @@ def test_keyboard_interrupt_returns_partial_image(scene):
     np.testing.assert_array_equal(seen[0][1], separate_renders(scene, [3], [1]))
     assert [s[0] for s in seen] == [0, 1, 2]
     assert seen[0][2] <= seen[1][2] <= seen[2][2]
+
+
+@pytest.fixture
+def default_sigint():
+    if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        pytest.skip("SIGINT has a handler other than Python's default here")
+    yield
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+def test_ctrl_c_stops_after_the_pass(scene, default_sigint):
+    """The first Ctrl-C only asks for a stop, which takes effect after the pass."""
+    returned = []
+
+    def callback(index, image, elapsed):
+        if index == 1:
+            signal.raise_signal(signal.SIGINT)
+            returned.append(index)  # (no KeyboardInterrupt raised here)
+
+    result = bsblc_mi.render_progressive(scene, spp=100, seed=3, callback=callback)
+    assert returned == [1] and result.interrupted and result.passes == 2 and result.spp == 2
+    np.testing.assert_array_equal(result.image, separate_renders(scene, [3, 4], [1, 1]))
+
+
+def test_second_ctrl_c_stops_at_once(scene, default_sigint):
+    raised = []
+
+    def callback(index, image, elapsed):
+        signal.raise_signal(signal.SIGINT)
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            raised.append(index)
+            raise
+
+    result = bsblc_mi.render_progressive(scene, spp=100, seed=3, callback=callback)
+    assert raised == [0] and result.interrupted and result.passes == 1
+
+
+def test_ctrl_c_during_a_pass_keeps_whole_passes(scene, default_sigint):
+    """SIGINT from another thread lands inside a pass (in the integrator's Python code): the
+    pass completes, and the result is the mean of whole passes."""
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    start = time.perf_counter()
+    timer.start()
+    try:
+        result = bsblc_mi.render_progressive(scene, time_budget=120.0, seed=5)
+    finally:
+        timer.cancel()
+    assert result.interrupted and result.passes >= 1
+    assert time.perf_counter() - start < 60
+    np.testing.assert_array_equal(
+        result.image, separate_renders(scene, result.seeds, [1] * result.passes))
+
+
+def test_own_sigint_handler_is_left_alone(scene):
+    seen = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
+    try:
+        result = bsblc_mi.render_progressive(
+            scene, spp=3, callback=lambda i, image, t: signal.raise_signal(signal.SIGINT))
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert seen == [signal.SIGINT] * 3 and not result.interrupted and result.passes == 3
 
 
 def test_interrupt_before_first_pass(scene, monkeypatch):
