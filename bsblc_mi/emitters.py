@@ -108,6 +108,8 @@ class EmitterTable:
                     f"(supported: area, point, spot, projector, directional, directionalarea, "
                     f"constant, envmap, sunsky)")
             kind[i] = _KIND_OF_CLASS[name]
+            if name in _POSE_ONLY:
+                _check_pose(e, *_POSE_ONLY[name])
             weight[i] = float(e.sampling_weight()) / total_weight
             if kind[i] == DIRECTIONAL_AREA:
                 # Its eval is 0 (a delta direction): the radiance at a pass's wavelengths comes
@@ -212,14 +214,6 @@ class EmitterTable:
         texture = _texture(emitter, "irradiance")
         m = _to_world(emitter)
         origin = (m[12], m[13], m[14])
-        scales = [math.sqrt(sum(m[4 * c + r] ** 2 for r in range(3))) for c in range(3)]
-        if max(abs(x - 1.0) for x in scales) > 1e-4:
-            # Mitsuba 3.9's projector disagrees with itself there: its sample_direction grows
-            # with the scale, its sample_ray does not (path renders 2x what ptracer does at 2).
-            raise UnsupportedEmitterError(
-                f"a 'projector' whose to_world scales (axis lengths {scales[0]:.4g}, "
-                f"{scales[1]:.4g}, {scales[2]:.4g}) is not supported: Mitsuba's own path and "
-                "ptracer render it differently; remove the scale (set the image with 'fov')")
         # A procedural image: Mitsuba's projector cannot sample it (its ptracer fails too). The
         # probe also builds the image's sampling distribution, which Mitsuba builds on first use:
         # built inside a recording, Dr.Jit cannot record the light kernel (it was traced).
@@ -417,6 +411,45 @@ class EmitterTable:
         kind = self.lookup(emitter, active)[0]
         return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
                 | (kind == DIRECTIONAL_AREA))
+
+
+#: Emitters whose ``to_world`` Mitsuba 3.9 renders consistently only as a pose: class name ->
+#: (plugin name, whether a uniform scale is fine, the fix to name). Scaled otherwise, its path
+#: and ptracer disagree (the sampled directions keep the scale's length; 32x32 mean of a lit
+#: floor, path / ptracer): a directional light at scale 2 0.30 / 0.04 against 0.15 / 0.15
+#: unscaled, an envmap's path 0.98 against 1.87 unscaled, a spot light scaled 3x along one axis
+#: across its beam 0.094 / 0.043 against 0.049 / 0.049, a projector at scale 2: path 2x ptracer.
+_POSE_ONLY = {
+    "SpotLight": ("spot", True, "use a rotation and translation (a uniform scale is fine; "
+                                "widen the beam with 'cutoff_angle')"),
+    "Projector": ("projector", False, "remove the scale (set the image with 'fov')"),
+    "DirectionalEmitter": ("directional", False,
+                           "use a rotation only (or the 'direction' parameter)"),
+    "EnvironmentMapEmitter": ("envmap", False,
+                              "use a rotation only (scale the radiance with 'scale')"),
+    "SunskyEmitter": ("sunsky", False, "use a rotation only"),
+}
+
+
+def _check_pose(emitter: mi.Emitter, plugin: str, uniform_scale_ok: bool, fix: str) -> None:
+    """Raises ``UnsupportedEmitterError`` where ``emitter``'s ``to_world`` is not a rotation
+    (and translation), times a uniform scale where ``uniform_scale_ok``."""
+    if "to_world" not in mi.traverse(emitter).keys():  # (constant: no pose)
+        return
+    m = _to_world(emitter)
+    axes = [m[4 * c:4 * c + 3] for c in range(3)]
+    lengths = [math.sqrt(sum(x * x for x in a)) for a in axes]
+    unit = lengths[0] if uniform_scale_ok else 1.0
+    tol = 1e-4
+    scaled = unit <= 0 or max(abs(n / unit - 1.0) for n in lengths) > tol
+    sheared = not scaled and max(abs(sum(a * b for a, b in zip(axes[i], axes[j])))
+                                 for i, j in ((0, 1), (0, 2), (1, 2))) > tol * unit ** 2
+    if scaled or sheared:
+        what = ("scales its axes (lengths " + ", ".join(f"{n:.4g}" for n in lengths) + ")"
+                if scaled else "shears its axes")
+        raise UnsupportedEmitterError(
+            f"a '{plugin}' light whose to_world {what} is not supported: "
+            f"Mitsuba's own path and ptracer render it differently; {fix}")
 
 
 def _to_world(obj) -> list:

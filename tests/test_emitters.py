@@ -307,6 +307,51 @@ def test_projector_that_mitsuba_cannot_render_consistently_is_rejected(change, m
         EmitterTable(scene)
 
 
+_SPOT_POSE = mi.ScalarTransform4f().look_at(origin=[0, 1.5, 0], target=[0, 0, 0], up=[0, 0, 1])
+_SKY_POSE = mi.ScalarTransform4f().rotate([1, 0, 0], 90)
+
+
+def _envmap(to_world) -> dict:
+    image = np.ones((8, 16, 3), np.float32)
+    image[:4] = 3.0
+    return {"type": "envmap", "bitmap": mi.Bitmap(image), "to_world": to_world}
+
+
+@pytest.mark.parametrize("emitter, message", [
+    ({"type": "spot", "to_world": _SPOT_POSE @ mi.ScalarTransform4f().scale([1, 3, 1])},
+     "'spot' light whose to_world scales its axes .lengths 1, 3, 1.*uniform scale is fine"),
+    ({"type": "directional", "to_world": _SPOT_POSE @ mi.ScalarTransform4f().scale(2)},
+     "'directional' light whose to_world scales.*rotation only"),
+    (lambda: _envmap(_SKY_POSE @ mi.ScalarTransform4f().scale(2)),
+     "'envmap' light whose to_world scales.*rotation only"),
+    ({"type": "sunsky", "to_world": _SKY_POSE @ mi.ScalarTransform4f().scale([1, 1, 2])},
+     "'sunsky' light whose to_world scales.*rotation only")],
+    ids=["spot non-uniform", "directional", "envmap", "sunsky"])
+def test_light_that_mitsuba_renders_inconsistently_when_scaled_is_rejected(emitter, message):
+    """Scaled, these lights' sampled directions keep the scale's length in Mitsuba 3.9, and
+    its path and ptracer disagree (emitters._POSE_ONLY gives the measured means): a clear
+    error instead of an image that matches neither."""
+    emitter = emitter() if callable(emitter) else emitter
+    scene = mi.load_dict(open_ground(emitter=emitter))
+    with pytest.raises(UnsupportedEmitterError, match=message):
+        EmitterTable(scene)
+
+
+@pytest.mark.parametrize("emitter", [
+    {"type": "spot", "to_world": _SPOT_POSE @ mi.ScalarTransform4f().scale(2)},
+    {"type": "spot", "to_world": _SPOT_POSE},
+    {"type": "directional", "direction": [0.3, -1, 0.2]},
+    {"type": "directional", "to_world": _SPOT_POSE},
+    lambda: _envmap(_SKY_POSE @ mi.ScalarTransform4f().rotate([0, 1, 0], 30)),
+    {"type": "sunsky", "to_world": _SKY_POSE},
+    {"type": "constant"}],
+    ids=["spot uniform scale", "spot", "directional", "directional pose", "envmap", "sunsky",
+         "constant"])
+def test_light_with_a_pose_is_accepted(emitter):
+    emitter = emitter() if callable(emitter) else emitter
+    EmitterTable(mi.load_dict(open_ground(emitter=emitter)))
+
+
 def test_unsupported_emitter_is_rejected():
     scene = mi.load_dict(open_ground(emitter={"type": "timed_sunsky"}))
     with pytest.raises(UnsupportedEmitterError, match="not supported"):
