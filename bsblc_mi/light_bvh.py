@@ -391,6 +391,14 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, slots: mi.Float, seed, eye_offset,
         virtual(start, n0, (max_size + 1) // 2, xl, bl, active & (n0 > 0), stats, out)
         virtual(start + n0, n1, max_size // 2, xr, br, active & (n1 > 0), stats, out)
 
+    def visit_leaf(k, xi_min, b, stats, extra):
+        """Leaf ``k``: its candidates go to the sink (masked to the lanes at a leaf)."""
+        cnt = dr.gather(mi.UInt32, bvh.count, k)
+        out = []
+        virtual((k - first_leaf) * leaf_size, cnt, leaf_size, xi_min, b, mi.Bool(True), stats,
+                out)
+        return stats, sink.emit(lane, out, extra)
+
     def cond(visiting, cur, sp, stack, stats, extra):
         return visiting
 
@@ -400,11 +408,14 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, slots: mi.Float, seed, eye_offset,
         is_leaf = k >= first_leaf
         internal = ~is_leaf
 
-        # Leaf: the virtual recursion over its slots, all in this iteration.
-        cnt = dr.gather(mi.UInt32, bvh.count, k, is_leaf)
-        out = []
-        virtual((k - first_leaf) * leaf_size, cnt, leaf_size, xi_min, b, is_leaf, stats, out)
-        extra = sink.emit(lane, out, extra)
+        # Leaf: the virtual recursion over its slots, all in this iteration. A symbolic `if`:
+        # a SIMD packet none of whose lanes is at a leaf skips it (the traversal kernel 3 to 4%
+        # faster than computing it masked for every lane, glossy_caustic at 64x64 and 128x128;
+        # 8 to 12% with a fixed c of 0.05; the same candidates).
+        stats, extra = dr.if_stmt((k, xi_min, b, stats, extra), is_leaf, visit_leaf,
+                                  lambda k, xi_min, b, stats, extra: (stats, extra),
+                                  mode="symbolic", arg_labels=("k", "xi_min", "b", "stats", "extra"),
+                                  label="bslc_leaf")
 
         # Internal node: children's numbers and box tests.
         kl, kr = 2 * k + 1, 2 * k + 2
