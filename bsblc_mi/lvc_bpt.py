@@ -1138,8 +1138,12 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             film_alpha[first] = 1.0
             # The same aperture sample gives the camera ray's own lens point (a pinhole ignores
             # it; a thin lens's importance at the aperture centre was 0 for some first hits).
-            _, importance = sensor.sample_direction(si, aperture, first)
-            camera_pdf_a = importance[0] * cos_hit
+            # A symbolic if: later iterations, with no first hit left, skip it (1 to 1.5% of
+            # the eye kernel, cornell_box).
+            camera_pdf_a = mi.Float(0.0)
+            if first:
+                _, importance = sensor.sample_direction(si, aperture, first)
+                camera_pdf_a = importance[0] * cos_hit
             dVCM = dr.select(first, dr.select(camera_pdf_a > 0,
                                               self.h(inputs.light_per_eye / camera_pdf_a), 0.0),
                              dr.select(valid, dVCM * self.h(dr.square(si.t)) / self.h(cos_hit),
