@@ -189,6 +189,9 @@ class BSLCBPTIntegrator(LVCBPTIntegrator):
         alpha = dr.gather(mi.Float, eye_alpha, lanes)
         z = z_rec.interaction(wavelengths, time)
         lobes = tech.make_lobe(z, z.to_world(z.wi), alpha)
+        # Evaluated together: the traversal and the gathers by candidate below read them, and
+        # a gather from an unevaluated array evaluates it alone (about 45 small kernels).
+        dr.eval(z_rec, lobes)
         positions = cache.vertices.positions(size)
         c = dr.zeros(mi.Float, size) + tech.c  # opaque: a new c must not recompile
         cand = self.find_candidates(positions, c, lobes, pass_seed)
