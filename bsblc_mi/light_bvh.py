@@ -412,10 +412,10 @@ def _traverse(bvh: LightBVH, lobes: EyeLobe, slots: mi.Float, seed, eye_offset,
         # a SIMD packet none of whose lanes is at a leaf skips it (the traversal kernel 3 to 4%
         # faster than computing it masked for every lane, glossy_caustic at 64x64 and 128x128;
         # 8 to 12% with a fixed c of 0.05; the same candidates).
-        stats, extra = dr.if_stmt((k, xi_min, b, stats, extra), is_leaf, visit_leaf,
-                                  lambda k, xi_min, b, stats, extra: (stats, extra),
-                                  mode="symbolic", arg_labels=("k", "xi_min", "b", "stats", "extra"),
-                                  label="bslc_leaf")
+        stats, extra = dr.if_stmt(
+            (k, xi_min, b, stats, extra), is_leaf, visit_leaf,
+            lambda k, xi_min, b, stats, extra: (stats, extra), mode="symbolic",
+            arg_labels=("k", "xi_min", "b", "stats", "extra"), label="bslc_leaf")
 
         # Internal node: children's numbers and box tests.
         kl, kr = 2 * k + 1, 2 * k + 2
