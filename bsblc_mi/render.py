@@ -10,11 +10,12 @@ image), so the mean of ``K`` passes is the float64 mean of ``K`` separate ``mi.r
 those seeds, rounded once to float32. The film's storage is averaged the same way and put back,
 so the film holds the mean too.
 
-Ctrl-C (SIGINT) ends the render after the pass it interrupts: a ``KeyboardInterrupt`` raised
-inside the Python code that Mitsuba and Dr.Jit call back from C++ (an integrator's ``render``,
-a frozen function's state) can leave a lock of theirs held, and the process hung (seen once in a
-test run of the CLI). So while the passes run, the first Ctrl-C only sets a flag that is read
-between passes, in plain Python; a second one interrupts at once (:func:`_stop_between_passes`).
+Ctrl-C (SIGINT) ends the render after the pass it interrupts: while the passes run, the first
+Ctrl-C only sets a flag that is read between passes, in plain Python, so that no
+``KeyboardInterrupt`` is raised inside the Python code that Mitsuba and Dr.Jit call back from
+C++ (an integrator's ``render``, a frozen function's state); a second one interrupts at once
+(:func:`_stop_between_passes`). (The CLI hung after Ctrl-C once in a test run with the interrupt
+raised at once, and once with this flag, its handler never having run: the cause is not known.)
 """
 from __future__ import annotations
 
@@ -296,6 +297,9 @@ def _stop_between_passes():
               file=sys.stderr, flush=True)
 
     previous = signal.signal(signal.SIGINT, on_sigint)
+    # A precaution: system calls that Ctrl-C interrupts in native code (Dr.Jit's and Mitsuba's
+    # threads) restart (SA_RESTART) instead of failing with EINTR; Python code sees no change.
+    signal.siginterrupt(signal.SIGINT, False)
     try:
         yield requested.is_set
     finally:

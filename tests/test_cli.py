@@ -99,17 +99,31 @@ def test_render_time_budget(tmp_path):
     assert meta["integrator"] == "ptracer"
 
 
+# `python -m bsblc_mi` with every thread's Python stack dumped on SIGUSR1 (faulthandler): a
+# render that hangs is killed with its stacks in the failure message.
+_WITH_STACK_DUMPS = ("import faulthandler, runpy, signal, sys; "
+                     "faulthandler.register(signal.SIGUSR1, all_threads=True); "
+                     "sys.argv[0] = 'bsblc'; runpy.run_module('bsblc_mi', run_name='__main__')")
+
+
 def test_ctrl_c_writes_partial_image(tmp_path):
     out = tmp_path / "partial.exr"
-    proc = subprocess.Popen([sys.executable, "-m", "bsblc_mi", "render", CORNELL, "-o", str(out),
-                             *SMALL, "--time", "120"], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-c", _WITH_STACK_DUMPS, "render", CORNELL,
+                             "-o", str(out), *SMALL, "--time", "120"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         first = proc.stderr.readline()  # the log line of the first pass
         assert "pass 1" in first, first
         time.sleep(0.3)
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
+        try:
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGUSR1)
+            time.sleep(2)
+            proc.kill()
+            stdout, stderr = proc.communicate()
+            pytest.fail(f"bsblc render still running 60 s after Ctrl-C; its stacks:\n{stderr}")
     finally:
         if proc.poll() is None:
             proc.kill()
