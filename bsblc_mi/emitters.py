@@ -440,7 +440,7 @@ def _check_pose(emitter: mi.Emitter, plugin: str, uniform_scale_ok: bool, fix: s
     axes = [m[4 * c:4 * c + 3] for c in range(3)]
     lengths = [math.sqrt(sum(x * x for x in a)) for a in axes]
     unit = lengths[0] if uniform_scale_ok else 1.0
-    tol = 1e-4
+    tol = 1e-3  # (a rotation written with three decimals, 0.707, is off by 2e-4)
     scaled = unit <= 0 or max(abs(n / unit - 1.0) for n in lengths) > tol
     sheared = not scaled and max(abs(sum(a * b for a, b in zip(axes[i], axes[j])))
                                  for i, j in ((0, 1), (0, 2), (1, 2))) > tol * unit ** 2
@@ -449,7 +449,8 @@ def _check_pose(emitter: mi.Emitter, plugin: str, uniform_scale_ok: bool, fix: s
                 if scaled else "shears its axes")
         raise UnsupportedEmitterError(
             f"a '{plugin}' light whose to_world {what} is not supported: "
-            f"Mitsuba's own path and ptracer render it differently; {fix}")
+            f"Mitsuba's own path and ptracer render it differently; {fix} (Mitsuba's "
+            "'rotate' does not normalize its axis: give it a unit axis)")
 
 
 def _to_world(obj) -> list:

@@ -14,12 +14,11 @@ Ctrl-C (SIGINT) ends the render after the pass it interrupts: while the passes r
 Ctrl-C only sets a flag that is read between passes, in plain Python, so that no
 ``KeyboardInterrupt`` is raised inside the Python code that Mitsuba and Dr.Jit call back from
 C++ (an integrator's ``render``, a frozen function's state); a second one interrupts at once
-(:func:`_stop_between_passes`). (The CLI hung after Ctrl-C once in a test run with the interrupt
+(:class:`_StopRequests`). (The CLI hung after Ctrl-C once in a test run with the interrupt
 raised at once, and once with this flag, its handler never having run: the cause is not known.)
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import numbers
 import os
@@ -276,34 +275,42 @@ def _positive(name: str, value: Optional[Union[int, float]], integral: bool) -> 
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
 
-@contextlib.contextmanager
-def _stop_between_passes():
-    """While active, the first SIGINT asks the render to stop after its pass, a second one
-    raises ``KeyboardInterrupt`` at once. Yields a function that says whether a stop was asked.
+class _StopRequests:
+    """Ctrl-C handling of :func:`render_progressive` (a context manager).
 
-    Only where SIGINT has Python's default handler and on the main thread (where signal
-    handlers run): a program's (or a notebook's) own handler is left alone."""
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
-        yield lambda: False
-        return
-    requested = threading.Event()
+    While active, on the main thread where SIGINT has Python's default handler (scripts, and
+    Jupyter, whose kernel installs it for a cell's run): the first SIGINT only sets
+    ``requested``, read between passes; a second one raises ``KeyboardInterrupt`` at once while
+    ``raise_on_second`` holds (the passes), and only sets the flag after them, so that the
+    completed passes are never lost. Elsewhere nothing is installed: a program's own handler
+    is left alone, and on another thread Ctrl-C interrupts the main thread, not the render."""
 
-    def on_sigint(signum, frame):
-        if requested.is_set():
+    def __init__(self):
+        self.requested = False
+        self.raise_on_second = True
+        self._previous = None
+
+    def _on_sigint(self, signum, frame):
+        if self.requested and self.raise_on_second:
+            self.raise_on_second = False  # (once: later ones cannot cut the result short)
             raise KeyboardInterrupt
-        requested.set()
-        print("\nbsblc_mi: Ctrl-C: stopping after this pass (Ctrl-C again stops at once)",
-              file=sys.stderr, flush=True)
+        if not self.requested:
+            self.requested = True
+            try:  # (a closed or broken stderr must not raise here, inside a pass)
+                print("\nbsblc_mi: Ctrl-C: stopping after this pass (Ctrl-C again stops at "
+                      "once)", file=sys.stderr, flush=True)
+            except (OSError, ValueError):
+                pass
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    # A precaution: system calls that Ctrl-C interrupts in native code (Dr.Jit's and Mitsuba's
-    # threads) restart (SA_RESTART) instead of failing with EINTR; Python code sees no change.
-    signal.siginterrupt(signal.SIGINT, False)
-    try:
-        yield requested.is_set
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    def __enter__(self) -> "_StopRequests":
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def render_progressive(scene: mi.Scene,
@@ -336,10 +343,10 @@ def render_progressive(scene: mi.Scene,
 
     Returns:
         The accumulated :class:`ProgressiveResult`. Ctrl-C ends the render after the pass it
-        interrupts, a second Ctrl-C at once (on the main thread, where SIGINT has Python's
-        default handler; elsewhere at once); either way, and on a ``KeyboardInterrupt`` from
-        ``callback`` or ``progress``, the passes completed so far are returned with
-        ``interrupted=True`` (a zero image if none completed).
+        interrupts, a second Ctrl-C at once (where SIGINT has Python's default handler on the
+        main thread, :class:`_StopRequests`; a program's own handler is left alone); either way,
+        and on a ``KeyboardInterrupt`` from ``callback`` or ``progress``, the passes completed so
+        far are returned with ``interrupted=True`` (a zero image if none completed).
         The sensor's film is left holding the mean image too (``film.develop()``, ``write()``),
         except for integrators with AOVs (``aov``, ``moment``), whose film holds the last pass.
 
@@ -376,7 +383,7 @@ def render_progressive(scene: mi.Scene,
     first_pass_s = 0.0
     interrupted = False
     start = time.perf_counter()
-    with _stop_between_passes() as stop_requested:
+    with _StopRequests() as stop:
         try:
             while True:
                 pass_spp = spp_per_pass if spp is None else min(spp_per_pass, spp - spp_done)
@@ -411,7 +418,7 @@ def render_progressive(scene: mi.Scene,
                     break
                 if time_budget is not None and elapsed >= time_budget:
                     break
-                if stop_requested():  # Ctrl-C during the pass: it is complete, stop here
+                if stop.requested:  # Ctrl-C during the pass: it is complete, stop here
                     interrupted = True
                     break
         except KeyboardInterrupt:
@@ -421,23 +428,27 @@ def render_progressive(scene: mi.Scene,
                 raise
             interrupted = True  # Ctrl-C inside mi.render's dr.custom arrives wrapped in RuntimeError
         finally:
+            stop.raise_on_second = False  # from here on Ctrl-C only sets the flag
             sampler.set_sample_count(scene_spp)
-    elapsed = time.perf_counter() - start
-    # (An interrupted pass has cleared the film: then one completed pass is put back too.)
-    if storage_total is not None and (len(seeds) > 1 or interrupted):
-        _store_mean(film, storage_total / spp_done, stored_channels)
+        # (A Ctrl-C during the last pass: the render is whole, and reports the request.)
+        interrupted = interrupted or stop.requested
+        elapsed = time.perf_counter() - start
+        # (An interrupted pass has cleared the film: then one completed pass is put back too.)
+        if storage_total is not None and (len(seeds) > 1 or interrupted):
+            _store_mean(film, storage_total / spp_done, stored_channels)
 
-    mean = None if total is None else _host_mean(total, spp_done, shape)
-    if mean is None:
-        size = film.crop_size()
-        n_channels = 3
-        mean = np.zeros((int(size[1]), int(size[0]), n_channels), dtype=np.float32)
-    return ProgressiveResult(
-        image=mean, spp=spp_done, passes=len(seeds), spp_per_pass=spp_per_pass, time_s=elapsed,
-        first_pass_s=first_pass_s, seeds=seeds, integrator=name, integrator_params=params,
-        channels=_channel_names(film, mean.shape[2]), stats=stats, interrupted=interrupted,
-        strategy_images={key: _host_mean(value, spp_done, shape)
-                         for key, value in strategy_totals.items()})
+        mean = None if total is None else _host_mean(total, spp_done, shape)
+        if mean is None:
+            size = film.crop_size()
+            n_channels = 3
+            mean = np.zeros((int(size[1]), int(size[0]), n_channels), dtype=np.float32)
+        return ProgressiveResult(
+            image=mean, spp=spp_done, passes=len(seeds), spp_per_pass=spp_per_pass,
+            time_s=elapsed, first_pass_s=first_pass_s, seeds=seeds, integrator=name,
+            integrator_params=params, channels=_channel_names(film, mean.shape[2]), stats=stats,
+            interrupted=interrupted,
+            strategy_images={key: _host_mean(value, spp_done, shape)
+                             for key, value in strategy_totals.items()})
 
 
 def write_exr(path: Union[str, os.PathLike], image: np.ndarray,

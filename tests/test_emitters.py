@@ -325,8 +325,13 @@ def _envmap(to_world) -> dict:
     (lambda: _envmap(_SKY_POSE @ mi.ScalarTransform4f().scale(2)),
      "'envmap' light whose to_world scales.*rotation only"),
     ({"type": "sunsky", "to_world": _SKY_POSE @ mi.ScalarTransform4f().scale([1, 1, 2])},
-     "'sunsky' light whose to_world scales.*rotation only")],
-    ids=["spot non-uniform", "directional", "envmap", "sunsky"])
+     "'sunsky' light whose to_world scales.*rotation only"),
+    ({"type": "directional", "to_world": mi.ScalarTransform4f(  # unit axes, not orthogonal
+        [[1, 0.6, 0, 0], [0, 0.8, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])},
+     "'directional' light whose to_world shears its axes"),
+    ({"type": "spot", "to_world": _SPOT_POSE @ mi.ScalarTransform4f().rotate([0.3, 1, 0.2], 30)},
+     "'spot' light whose to_world scales.*unit axis")],
+    ids=["spot non-uniform", "directional", "envmap", "sunsky", "shear", "rotate axis"])
 def test_light_that_mitsuba_renders_inconsistently_when_scaled_is_rejected(emitter, message):
     """Scaled, these lights' sampled directions keep the scale's length in Mitsuba 3.9, and
     its path and ptracer disagree (emitters._POSE_ONLY gives the measured means): a clear
@@ -344,9 +349,12 @@ def test_light_that_mitsuba_renders_inconsistently_when_scaled_is_rejected(emitt
     {"type": "directional", "to_world": _SPOT_POSE},
     lambda: _envmap(_SKY_POSE @ mi.ScalarTransform4f().rotate([0, 1, 0], 30)),
     {"type": "sunsky", "to_world": _SKY_POSE},
-    {"type": "constant"}],
+    {"type": "constant"},
+    {"type": "directional", "to_world": mi.ScalarTransform4f(  # a rotation to three decimals
+        [[0.707, -0.707, 0, 0], [0.707, 0.707, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])},
+    {"type": "spot", "to_world": _SPOT_POSE @ mi.ScalarTransform4f().scale([-1, 1, 1])}],
     ids=["spot uniform scale", "spot", "directional", "directional pose", "envmap", "sunsky",
-         "constant"])
+         "constant", "three decimals", "reflection"])
 def test_light_with_a_pose_is_accepted(emitter):
     emitter = emitter() if callable(emitter) else emitter
     EmitterTable(mi.load_dict(open_ground(emitter=emitter)))

@@ -228,20 +228,70 @@ def test_second_ctrl_c_stops_at_once(scene, default_sigint):
     assert raised == [0] and result.interrupted and result.passes == 1
 
 
-def test_ctrl_c_during_a_pass_keeps_whole_passes(scene, default_sigint):
-    """SIGINT from another thread lands inside a pass (in the integrator's Python code): the
-    pass completes, and the result is the mean of whole passes."""
-    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
-    start = time.perf_counter()
-    timer.start()
+def test_ctrl_c_during_a_pass_keeps_whole_passes(default_sigint):
+    """SIGINT from another thread while lvc_bpt's render (Python code called from C++) runs: that
+    pass completes and is the last, and the result is the mean of whole passes."""
+    scene = mi.load_file(CORNELL, res=48, max_depth=4)
+    integrator = mi.load_dict({"type": "lvc_bpt", "max_depth": 4})
+    calls = []  # [start, end] of each integrator.render call; end None if it never returned
+    render = integrator.render
+
+    def timed_render(*args, **kwargs):
+        calls.append([time.perf_counter(), None])
+        out = render(*args, **kwargs)
+        calls[-1][1] = time.perf_counter()
+        return out
+
+    integrator.render = timed_render
+    sent = []
+
+    def send():
+        sent.append(time.perf_counter())
+        os.kill(os.getpid(), signal.SIGINT)
+
+    timer = threading.Timer(0.5, send)
     try:
-        result = bsblc_mi.render_progressive(scene, time_budget=120.0, seed=5)
+        result = bsblc_mi.render_progressive(
+            scene, integrator, time_budget=120.0, seed=5, spp_per_pass=4,
+            progress=lambda info: info.pass_index == 0 and timer.start())
     finally:
         timer.cancel()
-    assert result.interrupted and result.passes >= 1
-    assert time.perf_counter() - start < 60
-    np.testing.assert_array_equal(
-        result.image, separate_renders(scene, result.seeds, [1] * result.passes))
+        del integrator.render
+    assert result.interrupted and sent and result.passes == len(calls)
+    # The pass that ran when the signal came completed (end set), and no other one began.
+    running = [c for c in calls if c[0] <= sent[0]][-1]
+    assert running[1] is not None and calls[-1] is running or calls[-1][0] > sent[0]
+    assert sum(c[0] > sent[0] for c in calls) <= 1
+    expected = separate_renders_with(scene, integrator, result.seeds, 4)
+    np.testing.assert_array_equal(result.image, expected)
+
+
+def separate_renders_with(scene, integrator, seeds, spp):
+    total = sum(np.asarray(mi.render(scene, integrator=integrator, seed=s, spp=spp),
+                           dtype=np.float64) for s in seeds)
+    return (total / len(seeds)).astype(np.float32)
+
+
+def test_ctrl_c_in_the_last_pass_is_reported(scene, default_sigint):
+    """The render is whole, and says that a stop was asked (a caller's loop can stop on it)."""
+    result = bsblc_mi.render_progressive(
+        scene, spp=2, callback=lambda i, image, t: i == 1 and signal.raise_signal(signal.SIGINT))
+    assert result.passes == 2 and result.interrupted
+
+
+def test_ctrl_c_after_the_passes_keeps_the_result(scene, default_sigint, monkeypatch):
+    """Two Ctrl-C while the result is built (after the passes) neither raise nor lose it."""
+    host_mean = R._host_mean
+
+    def interrupted_host_mean(*args):
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+        return host_mean(*args)
+
+    monkeypatch.setattr(R, "_host_mean", interrupted_host_mean)
+    result = bsblc_mi.render_progressive(scene, spp=2, seed=3)  # (no KeyboardInterrupt)
+    assert result.passes == 2
+    np.testing.assert_array_equal(result.image, separate_renders(scene, [3, 4], [1, 1]))
 
 
 def test_own_sigint_handler_is_left_alone(scene):
