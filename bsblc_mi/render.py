@@ -14,11 +14,13 @@ Ctrl-C (SIGINT) ends the render after the pass it interrupts: while the passes r
 Ctrl-C only sets a flag that is read between passes, in plain Python, so that no
 ``KeyboardInterrupt`` is raised inside the Python code that Mitsuba and Dr.Jit call back from
 C++ (an integrator's ``render``, a frozen function's state); a second one interrupts at once
-(:class:`_StopRequests`). (The CLI hung after Ctrl-C once in a test run with the interrupt
-raised at once, and once with this flag, its handler never having run: the cause is not known.)
+(:class:`_StopRequests`). During a C++ integrator's ``render`` SIGINT is blocked on the calling
+thread, away from the handler Mitsuba installs there, which can deadlock
+(:func:`_sigint_blocked_here`).
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import os
@@ -313,6 +315,33 @@ class _StopRequests:
             signal.signal(signal.SIGINT, self._previous)
 
 
+def _renders_in_cxx(integrator: mi.Integrator) -> bool:
+    """Whether ``integrator.render`` is Mitsuba's C++ binding (``path``, ``ptracer``, ...), not
+    a method written in Python (``lvc_bpt``, ``bslc_bpt``, ``prb``, ...)."""
+    return not hasattr(type(integrator).render, "__code__")
+
+
+@contextlib.contextmanager
+def _sigint_blocked_here(block: bool):
+    """Blocks SIGINT on the calling thread while active (where ``block`` and POSIX allows).
+
+    Why: Mitsuba 3.9's binding of a C++ integrator's ``render`` installs a SIGINT handler of
+    its own for the call (``ScopedSignalHandler``), which logs a message: it allocates memory,
+    so a Ctrl-C that lands while the thread is inside ``malloc`` deadlocks the process (seen
+    under load in about 3% of the CLI's Ctrl-C runs with ``path``: the stack showed the
+    handler blocked on the allocator's lock, inside ``malloc`` of the same thread). Blocked
+    here, the signal goes to another thread, idle or running a kernel, or waits until the
+    call returns, where Python's handler (restored by Mitsuba) takes it."""
+    if not block or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def render_progressive(scene: mi.Scene,
                        integrator: Optional[mi.Integrator] = None,
                        sensor: Union[int, mi.Sensor] = 0,
@@ -366,6 +395,7 @@ def render_progressive(scene: mi.Scene,
     if spp is None and time_budget is None:
         spp = scene_spp
     name, params = describe_integrator(integrator)
+    cxx_render = _renders_in_cxx(integrator)
 
     film = sensor_obj.film()
     # An integrator with AOVs (aov, moment) stores them after the weight channel: its film
@@ -388,8 +418,9 @@ def render_progressive(scene: mi.Scene,
             while True:
                 pass_spp = spp_per_pass if spp is None else min(spp_per_pass, spp - spp_done)
                 pass_seed = seed + len(seeds)
-                image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
-                                  spp=pass_spp, seed=pass_seed)
+                with _sigint_blocked_here(cxx_render):
+                    image = mi.render(scene, integrator=integrator, sensor=sensor_obj,
+                                      spp=pass_spp, seed=pass_seed)
                 shape = tuple(image.shape)
                 new_total = _add(total, mi.Float64(image.array), pass_spp)
                 if film_mean:

@@ -294,6 +294,29 @@ def test_ctrl_c_after_the_passes_keeps_the_result(scene, default_sigint, monkeyp
     np.testing.assert_array_equal(result.image, separate_renders(scene, [3, 4], [1, 1]))
 
 
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+@pytest.mark.parametrize("integrator, blocked", [("path", True), ("ptracer", True),
+                                                 ("lvc_bpt", False)])
+def test_sigint_is_blocked_during_a_cxx_integrators_render(scene, monkeypatch, integrator,
+                                                           blocked):
+    """Mitsuba's binding of a C++ integrator's render installs a SIGINT handler that allocates
+    (a Ctrl-C inside malloc deadlocked the CLI): the main thread blocks SIGINT for those calls
+    only, and unblocks it after."""
+    masks = []
+    render = mi.render
+
+    def recording_render(*args, **kwargs):
+        masks.append(signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, []))
+        return render(*args, **kwargs)
+
+    monkeypatch.setattr(mi, "render", recording_render)
+    integ = mi.load_dict({"type": integrator, "max_depth": 3})
+    assert R._renders_in_cxx(integ) == blocked
+    result = bsblc_mi.render_progressive(scene, integ, spp=2)
+    assert result.passes == 2 and masks == [blocked, blocked]
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
 def test_own_sigint_handler_is_left_alone(scene):
     seen = []
     previous = signal.signal(signal.SIGINT, lambda signum, frame: seen.append(signum))
