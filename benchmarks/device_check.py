@@ -41,9 +41,11 @@ REPLICAS, SPP = 8, 16
 CPU_VARIANT = "llvm_ad_rgb"
 
 
-def render(scene, integrator: dict, spp: int, seed: int) -> np.ndarray:
-    return np.asarray(mi.render(scene, integrator=mi.load_dict(integrator), spp=spp, seed=seed),
-                      dtype=np.float64)[..., :3]
+def renders(scene, integrator: dict, spp: int, seeds) -> list:
+    """Images of one integrator instance (its kernels recorded once) for each seed."""
+    it = mi.load_dict(integrator)
+    return [np.asarray(mi.render(scene, integrator=it, spp=spp, seed=seed),
+                       dtype=np.float64)[..., :3] for seed in seeds]
 
 
 def block_means(image: np.ndarray, blocks: int = 4) -> np.ndarray:
@@ -116,26 +118,26 @@ def main() -> int:
         methods = {m: {"type": m, "max_depth": depth} for m in ("lvc_bpt", "bslc_bpt")}
         mi.set_variant(CPU_VARIANT)
         cpu_scene = mi.load_file(path, res=args.res)
-        cpu = {m: [render(cpu_scene, d, SPP, 3000 + r) for r in range(REPLICAS)]
+        cpu = {m: renders(cpu_scene, d, SPP, range(3000, 3000 + REPLICAS))
                for m, d in methods.items()}
         mi.set_variant(args.variant)
         scene = mi.load_file(path, res=args.res)
         for m, d in methods.items():
-            images = [render(scene, d, SPP, 2000 + r) for r in range(REPLICAS)]
+            images = renders(scene, d, SPP, range(2000, 2000 + REPLICAS))
             z, rel = agree(images, cpu[m], clamp=True)
             check(z < 5.0, f"{name} {m} vs {m} on {CPU_VARIANT} (clamped): worst |z| {z:.2f} "
                   f"over the image and 16 blocks, whole-image difference {rel:+.2%}")
             if ref_name and m == "lvc_bpt":
                 ref = {"type": ref_name, "max_depth": depth}
-                refs = [render(scene, ref, 4 * SPP, 1000 + r) for r in range(REPLICAS)]
+                refs = renders(scene, ref, 4 * SPP, range(1000, 1000 + REPLICAS))
                 z, rel = agree(images, refs, clamp=False)
                 check(z < 5.0, f"{name} {m} vs {ref_name}: worst |z| {z:.2f} over the image "
                       f"and 16 blocks, whole-image difference {rel:+.2%}")
         lvc = methods["lvc_bpt"]
-        first, second = render(scene, lvc, 2, 7), render(scene, lvc, 2, 7)
+        first, second = renders(scene, lvc, 2, [7, 7])
         check(np.array_equal(first, second), f"{name} lvc_bpt same seed, same image")
         with dr.scoped_set_flag(dr.JitFlag.KernelFreezing, False):
-            traced = render(scene, lvc, 2, 7)
+            traced, = renders(scene, lvc, 2, [7])
         check(np.array_equal(first, traced), f"{name} lvc_bpt frozen = traced")
         compiled = kernels_compiled_later(scene, lvc)
         check(compiled <= 1, f"{name} lvc_bpt kernels compiled in later passes: {compiled}")

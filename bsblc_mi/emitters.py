@@ -254,7 +254,7 @@ class EmitterTable:
         it.p = ray.o + ray.d
         it.time = time
         it.wavelengths = wavelengths
-        delta = (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
+        delta = _kind_in(kind, POINT, SPOT, PROJECTOR, DIRECTIONAL)
         _, w_delta = emitter.sample_direction(it, mi.Point2f(0.5), delta)
         value = dr.select(delta, w_delta, value)
         if self.directional_areas:
@@ -370,14 +370,15 @@ class EmitterTable:
         whose position (or direction) is not sampled [ALGORITHM.md 2, SmallVCM ``directPdfW``];
         0 for a directional area light, which NEE cannot sample."""
         kind, inv_area, _, pick = self.lookup(ds.emitter, active)
-        nee = scene.pdf_emitter_direction(ref, ds, active & ((kind == AREA) | (kind == ENVIRONMENT)))
+        sampled = _kind_in(kind, AREA, ENVIRONMENT)  # (NEE samples the point or direction)
+        nee = scene.pdf_emitter_direction(ref, ds, active & sampled)
         if self.has_sphere:
             idx = self._index(ds.emitter)
             radius = dr.gather(mi.Float, self.sphere_radius, idx, active & (kind == AREA))
             sphere = active & (radius > 0)
             nee = dr.select(sphere, pick * self._sphere_pdf(ref, ds, idx, radius, inv_area, sphere),
                             nee)
-        return dr.select((kind == AREA) | (kind == ENVIRONMENT), nee,
+        return dr.select(sampled, nee,
                          dr.select(kind == DIRECTIONAL_AREA, 0.0, pick))
 
     def _sphere_pdf(self, ref: mi.Interaction3f, ds: mi.DirectionSample3f, idx: mi.UInt32,
@@ -399,18 +400,16 @@ class EmitterTable:
 
     def is_delta(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return ((kind == POINT) | (kind == SPOT) | (kind == PROJECTOR) | (kind == DIRECTIONAL)
-                | (kind == DIRECTIONAL_AREA))
+        return _kind_in(kind, POINT, SPOT, PROJECTOR, DIRECTIONAL, DIRECTIONAL_AREA)
 
     def has_surface_point(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         """Lights whose rays start at a point of a shape, drawn by ``sample_position``."""
         kind = self.lookup(emitter, active)[0]
-        return (kind == AREA) | (kind == DIRECTIONAL_AREA)
+        return _kind_in(kind, AREA, DIRECTIONAL_AREA)
 
     def is_finite(self, emitter: mi.EmitterPtr, active: mi.Bool) -> mi.Bool:
         kind = self.lookup(emitter, active)[0]
-        return ((kind == AREA) | (kind == POINT) | (kind == SPOT) | (kind == PROJECTOR)
-                | (kind == DIRECTIONAL_AREA))
+        return _kind_in(kind, AREA, POINT, SPOT, PROJECTOR, DIRECTIONAL_AREA)
 
 
 #: Emitters whose ``to_world`` Mitsuba 3.9 renders consistently only as a pose: class name ->
@@ -451,6 +450,14 @@ def _check_pose(emitter: mi.Emitter, plugin: str, uniform_scale_ok: bool, fix: s
             f"a '{plugin}' light whose to_world {what} is not supported: "
             f"Mitsuba's own path and ptracer render it differently; {fix} (Mitsuba's "
             "'rotate' does not normalize its axis: give it a unit axis)")
+
+
+def _kind_in(kind: mi.UInt32, *kinds: int) -> mi.Bool:
+    """Whether each lane's emitter kind is one of ``kinds``."""
+    result = kind == kinds[0]
+    for k in kinds[1:]:
+        result |= kind == k
+    return result
 
 
 def _to_world(obj) -> list:

@@ -450,7 +450,6 @@ def render_progressive(scene: mi.Scene,
                 if time_budget is not None and elapsed >= time_budget:
                     break
                 if stop.requested:  # Ctrl-C during the pass: it is complete, stop here
-                    interrupted = True
                     break
         except KeyboardInterrupt:
             interrupted = True
@@ -461,7 +460,7 @@ def render_progressive(scene: mi.Scene,
         finally:
             stop.raise_on_second = False  # from here on Ctrl-C only sets the flag
             sampler.set_sample_count(scene_spp)
-        # (A Ctrl-C during the last pass: the render is whole, and reports the request.)
+        # (Also a Ctrl-C during the last pass: the render is whole, and reports the request.)
         interrupted = interrupted or stop.requested
         elapsed = time.perf_counter() - start
         # (An interrupted pass has cleared the film: then one completed pass is put back too.)

@@ -32,11 +32,12 @@ def assert_constant(image, value, shape=(16, 16, 3)):
         assert np.all(np.isfinite(image)) and abs(image.mean() / value - 1) < 0.3
 
 
-def separate_renders(scene, seeds, spps):
+def separate_renders(scene, seeds, spps, integrator=None):
     """The oracle: independent mi.render calls, averaged with weights spp_i (float64)."""
     total = None
     for seed, spp in zip(seeds, spps):
-        image = np.asarray(mi.render(scene, seed=seed, spp=spp), dtype=np.float64) * spp
+        image = np.asarray(mi.render(scene, integrator=integrator, seed=seed, spp=spp),
+                           dtype=np.float64) * spp
         total = image if total is None else total + image
     return (total / sum(spps)).astype(np.float32)
 
@@ -260,16 +261,10 @@ def test_ctrl_c_during_a_pass_keeps_whole_passes(default_sigint):
     assert result.interrupted and sent and result.passes == len(calls)
     # The pass that ran when the signal came completed (end set), and no other one began.
     running = [c for c in calls if c[0] <= sent[0]][-1]
-    assert running[1] is not None and calls[-1] is running or calls[-1][0] > sent[0]
+    assert running[1] is not None and (calls[-1] is running or calls[-1][0] > sent[0])
     assert sum(c[0] > sent[0] for c in calls) <= 1
-    expected = separate_renders_with(scene, integrator, result.seeds, 4)
+    expected = separate_renders(scene, result.seeds, [4] * result.passes, integrator)
     np.testing.assert_array_equal(result.image, expected)
-
-
-def separate_renders_with(scene, integrator, seeds, spp):
-    total = sum(np.asarray(mi.render(scene, integrator=integrator, seed=s, spp=spp),
-                           dtype=np.float64) for s in seeds)
-    return (total / len(seeds)).astype(np.float32)
 
 
 def test_ctrl_c_in_the_last_pass_is_reported(scene, default_sigint):
