@@ -40,6 +40,7 @@ import numpy as np
 
 from . import mis as _mis
 from . import rng as _rng
+from .bsdf_calls import eval_pdf_both_ways, sample_with_reverse_pdf
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
 from .film_storage import combined_raw, store_raw
@@ -112,9 +113,11 @@ def geometric_ratio(si: mi.SurfaceInteraction3f, wo_world: mi.Vector3f) -> mi.Fl
 
 
 def adjoint_eval(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, wo_local: mi.Vector3f,
-                 wo_world: mi.Vector3f, active: mi.Bool):
+                 wo_world: mi.Vector3f, active: mi.Bool, ctx_forward: mi.BSDFContext = None):
     """Importance transport's ``f cos`` at ``si`` from ``si.wi`` toward ``wo``, and the density of
-    sampling ``si.wi`` from ``wo`` (the reverse density; MITSUBA_NOTES).
+    sampling ``si.wi`` from ``wo`` (the reverse density; MITSUBA_NOTES); with ``ctx_forward``
+    also the density of sampling ``wo`` from ``si.wi`` in that context, from the same dispatch
+    (bsdf_calls.py).
 
     The adjoint BSDF with shading normals [Veach 1997, 5.3]: ``f(wo -> wi) |n_s.wi| |n_g.wo| /
     |n_g.wi|``, i.e. the radiance-mode BSDF of the reversed pair (what an eye subpath sees, with
@@ -123,9 +126,13 @@ def adjoint_eval(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, wo_local: mi.Vec
     an importance-mode value corrected with ``si.sh_frame`` was +7% off on a bump-mapped box."""
     si_rev = mi.SurfaceInteraction3f(si)
     si_rev.wi = wo_local
-    value, pdf_rev = bsdf.eval_pdf(mi.BSDFContext(mi.TransportMode.Radiance), si_rev, si.wi,
-                                   active)
-    return value * geometric_ratio(si, wo_world), pdf_rev
+    radiance = mi.BSDFContext(mi.TransportMode.Radiance)
+    if ctx_forward is None:
+        value, pdf_rev = bsdf.eval_pdf(radiance, si_rev, si.wi, active)
+        return value * geometric_ratio(si, wo_world), pdf_rev
+    value, pdf_rev, pdf_fwd = eval_pdf_both_ways(bsdf, radiance, si_rev, si.wi, active,
+                                                 ctx_reverse=ctx_forward)
+    return value * geometric_ratio(si, wo_world), pdf_rev, pdf_fwd
 
 
 def delta_adjoint_factor(si: mi.SurfaceInteraction3f, bs: mi.BSDFSample3f,
@@ -210,14 +217,6 @@ def position_in_pixel(pixel: mi.Vector2i, u: mi.Point2f) -> mi.Point2f:
     below = dr.select(upper > 0, bits - 1, dr.select(upper == 0, mi.Vector2u(0x80000001), bits + 1))
     last = dr.reinterpret_array(mi.Vector2f, below)
     return mi.Point2f(dr.minimum(lower + u, last))
-
-
-def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f,
-                wo_local: mi.Vector3f, active: mi.Bool) -> mi.Float:
-    """Solid-angle density of sampling ``si.wi`` when arriving from ``wo_local`` (MITSUBA_NOTES)."""
-    si_rev = mi.SurfaceInteraction3f(si)
-    si_rev.wi = wo_local
-    return bsdf.pdf(ctx, si_rev, si.wi, active)
 
 
 def _stale_splats(args, result) -> bool:
@@ -814,17 +813,21 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         importance transport).
 
         Returns (bs, wo_world, is_delta_lobe, beta, dVCM, dVC, active)."""
-        bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active), sampler.next_2d(active),
-                                      active)
+        sample1, sample2 = sampler.next_1d(active), sampler.next_2d(active)
+        with_derivatives = adjoint and self._layout is LightVerticesWithDerivatives
+        if with_derivatives:
+            bs, bsdf_weight = bsdf.sample(ctx, si, sample1, sample2, active)
+        else:
+            bs, bsdf_weight, pdf_rev = sample_with_reverse_pdf(bsdf, ctx, si, sample1, sample2,
+                                                               active)
         wo_world = si.to_world(bs.wo)
         is_delta_lobe = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
         smooth = active & ~is_delta_lobe
-        if adjoint and self._layout is LightVerticesWithDerivatives:
+        if with_derivatives:
             # Bump or normal maps: the adjoint's value (adjoint_eval) over the density.
             value, pdf_rev = adjoint_eval(bsdf, si, bs.wo, wo_world, smooth)
             smooth_weight = dr.select(bs.pdf > 0, value / bs.pdf, 0.0)
         else:
-            pdf_rev = reverse_pdf(bsdf, ctx, si, bs.wo, smooth)
             # Where the BSDF's shading normal is si's, Veach's correction of the importance-mode
             # sample weight: the same value where Mitsuba's sample() agrees with eval() / pdf()
             # (tests: test_adjoint_is_the_importance_mode_value_...), without a second BSDF
@@ -1204,8 +1207,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
                 to_light = spawn_ray_to(si, ds.p, self._ray_floor)
             nee &= ~scene.ray_test(to_light, nee)
             wo = si.to_local(ds.d)
-            f, pdf_fwd = bsdf.eval_pdf(ctx, si, wo, nee)
-            pdf_rev = reverse_pdf(bsdf, ctx, si, wo, nee)
+            f, pdf_fwd, pdf_rev = eval_pdf_both_ways(bsdf, ctx, si, wo, nee)
             light_is_area = table.lookup(ds.emitter, nee)[0] == AREA
             cos_at_light = dr.select(light_is_area, dr.abs(dr.dot(ds.n, ds.d)), 1.0)
             cos_to_light = dr.abs(dr.dot(si.n, ds.d))
@@ -1306,12 +1308,11 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
         direction = d / dist
         active &= dist2 > 0
         wo_z = z.to_local(direction)
-        f_z, pdf_z_fwd = bsdf_z.eval_pdf(ctx, z, wo_z, active)
-        pdf_z_rev = reverse_pdf(bsdf_z, ctx, z, wo_z, active)
+        f_z, pdf_z_fwd, pdf_z_rev = eval_pdf_both_ways(bsdf_z, ctx, z, wo_z, active)
         bsdf_y = y_si.bsdf()
         wo_y = y_si.to_local(-direction)
-        f_y, pdf_y_rev = adjoint_eval(bsdf_y, y_si, wo_y, -direction, active)
-        pdf_y_fwd = bsdf_y.pdf(ctx_light, y_si, wo_y, active)
+        f_y, pdf_y_rev, pdf_y_fwd = adjoint_eval(bsdf_y, y_si, wo_y, -direction, active,
+                                                 ctx_forward=ctx_light)
         cos_z = dr.dot(z.n, direction)
         cos_y = dr.dot(y_si.n, direction)
         w_light = (self.h(_mis.pdf_w_to_a(pdf_z_fwd, dist2, cos_y))

@@ -335,7 +335,8 @@ def test_adjoint_is_the_importance_mode_value_with_the_shading_normal_correction
     shading-normal correction |n_s.wi n_g.wo| / |n_s.wo n_g.wi| [Veach 1997, 5.3], and its
     density is the reverse density; shading and geometric normals differ here, and the
     directions cover both sides."""
-    from bsblc_mi.lvc_bpt import adjoint_eval, reverse_pdf
+    from bsblc_mi.bsdf_calls import reverse_pdf
+    from bsblc_mi.lvc_bpt import adjoint_eval
     n = 4096
     rng = mi.PCG32(n, 5)
 

@@ -23,7 +23,7 @@ import pytest
 import bsblc_mi  # noqa: F401  (registers lvc_bpt)
 from bsblc_mi import mis
 from bsblc_mi.emitters import EmitterTable
-from bsblc_mi.lvc_bpt import reverse_pdf
+from bsblc_mi.bsdf_calls import reverse_pdf
 from bsblc_mi.vertex_cache import LightVertices
 
 from _stats import diffuse_box
