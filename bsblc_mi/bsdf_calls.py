@@ -19,8 +19,9 @@ import drjit as dr
 import mitsuba as mi
 
 
-def _swapped(si: mi.SurfaceInteraction3f, wi: mi.Vector3f) -> mi.SurfaceInteraction3f:
-    """``si`` arriving from ``wi`` instead (a copy: the caller's interaction is left alone)."""
+def with_wi(si: mi.SurfaceInteraction3f, wi: mi.Vector3f) -> mi.SurfaceInteraction3f:
+    """``si`` arriving from ``wi`` (local) instead: a copy, the caller's interaction is left
+    alone."""
     si_rev = mi.SurfaceInteraction3f(si)
     si_rev.wi = wi
     return si_rev
@@ -29,7 +30,7 @@ def _swapped(si: mi.SurfaceInteraction3f, wi: mi.Vector3f) -> mi.SurfaceInteract
 def reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f,
                 wo: mi.Vector3f, active: mi.Bool) -> mi.Float:
     """The density of sampling ``si.wi`` when arriving from ``wo``, alone."""
-    return bsdf.pdf(ctx, _swapped(si, wo), si.wi, active)
+    return bsdf.pdf(ctx, with_wi(si, wo), si.wi, active)
 
 
 def eval_pdf_both_ways(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInteraction3f,
@@ -42,7 +43,7 @@ def eval_pdf_both_ways(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.SurfaceInte
         if b is None:  # lanes without a BSDF: zeros, as a method call through a null pointer
             return mi.Spectrum(0.0), mi.Float(0.0), mi.Float(0.0)
         value, pdf = b.eval_pdf(ctx, si, wo, active)
-        return value, pdf, b.pdf(ctx_reverse, _swapped(si, wo), si.wi, active)
+        return value, pdf, b.pdf(ctx_reverse, with_wi(si, wo), si.wi, active)
 
     return dr.dispatch(bsdf, queries, si, wo, active)
 
@@ -56,6 +57,6 @@ def sample_with_reverse_pdf(bsdf: mi.BSDFPtr, ctx: mi.BSDFContext, si: mi.Surfac
         if b is None:  # (as above)
             return dr.zeros(mi.BSDFSample3f), mi.Spectrum(0.0), mi.Float(0.0)
         bs, weight = b.sample(ctx, si, sample1, sample2, active)
-        return bs, weight, b.pdf(ctx, _swapped(si, bs.wo), si.wi, active)
+        return bs, weight, b.pdf(ctx, with_wi(si, bs.wo), si.wi, active)
 
     return dr.dispatch(bsdf, queries, si, sample1, sample2, active)

@@ -40,7 +40,7 @@ import numpy as np
 
 from . import mis as _mis
 from . import rng as _rng
-from .bsdf_calls import eval_pdf_both_ways, sample_with_reverse_pdf
+from .bsdf_calls import eval_pdf_both_ways, sample_with_reverse_pdf, with_wi
 from .emitters import AREA, EmitterTable, light_point_interaction
 from .film_edges import eye_sample_region, splat_coverage
 from .film_storage import combined_raw, store_raw
@@ -124,15 +124,14 @@ def adjoint_eval(bsdf: mi.BSDFPtr, si: mi.SurfaceInteraction3f, wo_local: mi.Vec
     its shading cosine) times ``geometric_ratio``. It needs no shading normal of its own, so it
     is exact also where Mitsuba perturbs the frame inside the BSDF (``bumpmap``, ``normalmap``):
     an importance-mode value corrected with ``si.sh_frame`` was +7% off on a bump-mapped box."""
-    si_rev = mi.SurfaceInteraction3f(si)
-    si_rev.wi = wo_local
+    si_rev = with_wi(si, wo_local)
     radiance = mi.BSDFContext(mi.TransportMode.Radiance)
     if ctx_forward is None:
-        value, pdf_rev = bsdf.eval_pdf(radiance, si_rev, si.wi, active)
-        return value * geometric_ratio(si, wo_world), pdf_rev
-    value, pdf_rev, pdf_fwd = eval_pdf_both_ways(bsdf, radiance, si_rev, si.wi, active,
-                                                 ctx_reverse=ctx_forward)
-    return value * geometric_ratio(si, wo_world), pdf_rev, pdf_fwd
+        value, *pdfs = bsdf.eval_pdf(radiance, si_rev, si.wi, active)
+    else:
+        value, *pdfs = eval_pdf_both_ways(bsdf, radiance, si_rev, si.wi, active,
+                                          ctx_reverse=ctx_forward)
+    return (value * geometric_ratio(si, wo_world), *pdfs)
 
 
 def delta_adjoint_factor(si: mi.SurfaceInteraction3f, bs: mi.BSDFSample3f,
@@ -914,8 +913,7 @@ class LVCBPTIntegrator(mi.SamplingIntegrator):
             # Patch 3 [ALGORITHM.md 6]: a camera-visible eligible vertex and its predecessor
             # (a surface) form a split the roulette samples too.
             tech = self.technique
-            si_eye = mi.SurfaceInteraction3f(si)
-            si_eye.wi = wo
+            si_eye = with_wi(si, wo)
             at_z, alpha = tech.eligible(si_eye, bsdf, active & (v.path_length > 1))
             lobe = tech.make_lobe(si, ds.d, alpha)
             p = tech.prob_at(lobe, si_eye, bsdf, v.previous_vertex(), at_z)
